@@ -1,0 +1,102 @@
+"""Typed messages passed between tacflight's components.
+
+Frames and units (DESIGN.md): the world frame is ENU, metres, z up, yaw 0 along +x; the body
+frame is x forward (the camera's optical axis, the paper's roll axis), y left, z up; quaternions
+are ``[w, x, y, z]`` and rotate body vectors into the world frame.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from tacflight.params import CameraParams
+
+QUAT_NORM_TOL = 1e-3
+"""How far from 1 the norm of a pose quaternion may be before it is rejected."""
+
+
+def quat_to_matrix(quat_wxyz: np.ndarray) -> np.ndarray:
+    """Rotation matrix (3, 3), body to world, of a unit quaternion ``[w, x, y, z]``."""
+    w, x, y, z = (float(v) for v in quat_wxyz)
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+        ]
+    )
+
+
+def quat_from_euler(roll_rad: float, pitch_rad: float, yaw_rad: float) -> np.ndarray:
+    """Unit quaternion ``[w, x, y, z]`` of the 3-2-1 (yaw, pitch, roll) Tait-Bryan angles [rad]."""
+    cr, sr = np.cos(roll_rad / 2), np.sin(roll_rad / 2)
+    cp, sp = np.cos(pitch_rad / 2), np.sin(pitch_rad / 2)
+    cy, sy = np.cos(yaw_rad / 2), np.sin(yaw_rad / 2)
+    return np.array(
+        [
+            cr * cp * cy + sr * sp * sy,
+            sr * cp * cy - cr * sp * sy,
+            cr * sp * cy + sr * cp * sy,
+            cr * cp * sy - sr * sp * cy,
+        ]
+    )
+
+
+@dataclass(frozen=True)
+class Pose:
+    """A rigid pose in the world frame.
+
+    ``position_enu_m``: shape (3,), ENU [m]. ``quat_wxyz``: shape (4,), unit quaternion
+    ``[w, x, y, z]`` rotating body (or camera) axes into the world frame. Construction does not
+    validate (messages may come from outside); :meth:`validate` does.
+    """
+
+    position_enu_m: np.ndarray
+    quat_wxyz: np.ndarray
+
+    @staticmethod
+    def from_yaw(position_enu_m: np.ndarray | list[float], yaw_rad: float,
+                 pitch_rad: float = 0.0, roll_rad: float = 0.0) -> Pose:
+        """A pose from a position [m] and 3-2-1 Euler angles [rad] (yaw 0 along +x, CCW)."""
+        return Pose(
+            np.asarray(position_enu_m, dtype=float).copy(),
+            quat_from_euler(roll_rad, pitch_rad, yaw_rad),
+        )
+
+    def validate(self) -> None:
+        """Raise ``ValueError`` naming what is wrong: shape, a non-finite value, a non-unit
+        quaternion."""
+        p = np.asarray(self.position_enu_m)
+        q = np.asarray(self.quat_wxyz)
+        if p.shape != (3,):
+            raise ValueError(f"pose position_enu_m must have shape (3,), got {p.shape}")
+        if q.shape != (4,):
+            raise ValueError(f"pose quat_wxyz must have shape (4,), got {q.shape}")
+        if not np.all(np.isfinite(p)):
+            raise ValueError(f"pose position_enu_m is not finite: {p}")
+        if not np.all(np.isfinite(q)):
+            raise ValueError(f"pose quat_wxyz is not finite: {q}")
+        norm = float(np.linalg.norm(q))
+        if abs(norm - 1.0) > QUAT_NORM_TOL:
+            raise ValueError(f"pose quat_wxyz is not a unit quaternion (norm {norm:.6f}): {q}")
+
+    def rotation(self) -> np.ndarray:
+        """Rotation matrix (3, 3) body to world."""
+        return quat_to_matrix(np.asarray(self.quat_wxyz))
+
+
+@dataclass(frozen=True)
+class DepthFrame:
+    """One depth image from the forward-facing camera.
+
+    ``depth_m``: shape (camera.height_px, camera.width_px), float32 or float64, metres along the
+    optical axis (body x); NaN or +inf where nothing was hit within range. Row 0 is the top of
+    the image, column 0 its left. ``camera``: the intrinsics and range the frame was taken
+    with. ``stamp_s``: capture time [s] on the clock of whoever made the frame.
+    """
+
+    depth_m: np.ndarray
+    camera: CameraParams
+    stamp_s: float = 0.0
