@@ -1,0 +1,555 @@
+"""The voxel map over V: depth-frame integration, box counts, distance field (paper II-A).
+
+Each voxel of V is unexplored, explored-free or explored-occupied; the obstacles' set
+O = V_occupied ∩ V_explored is the set of explored-occupied voxels.
+
+How a frame is integrated
+-------------------------
+:meth:`VoxelMap.integrate` has the semantics of ray casting every pixel, as OctoMap's
+``insertPointCloud`` does, computed in the way that scales:
+
+* The voxel a ray ends in (the measured range plus ``MapParams.hit_offset_m``) becomes a *hit*.
+* A voxel a ray passes before its end, or before ``max_range_m`` when the pixel has no return
+  (NaN or +inf, or a finite depth beyond the range), becomes a *miss*. Instead of walking every
+  ray through the grid, each voxel in the camera's frustum is projected into the image: it is a
+  miss when its centre lies in the field of view at a range shorter than its pixel's free range
+  (the measured range, or ``max_range_m`` for no return). Voxels whose centre projects just
+  outside the image are kept when the nearest border ray passes through them. This visits every
+  voxel of the frustum once instead of every ray's voxels once per ray, so its cost does not grow
+  with the image resolution.
+* A pixel of depth 0, or closer than ``min_range_m``, carries no measurement (depth cameras
+  report 0 where they have no data) and clears nothing.
+* In one frame each voxel is updated at most once, and a hit wins over a miss (OctoMap's rule,
+  so that grazing rays do not punch holes into surfaces).
+
+How a later observation overrides an earlier one
+-------------------------------------------------
+Each voxel keeps a clamped occupancy log-odds (``MapParams``): a hit adds ``log_odds_hit``, a
+miss adds ``log_odds_miss``, the sum is clamped to ``[log_odds_min, log_odds_max]``. A voxel is
+explored once it has been hit or missed at least once, and it is occupied while its log-odds is
+> 0. So an obstacle seen once and then seen through turns free after a few frames, and a voxel
+long seen free needs several hits to turn occupied: isolated noise neither erases a wall nor
+creates a phantom obstacle. Explored voxels never become unexplored again.
+
+What later stages get
+---------------------
+* :meth:`box_counts`: numbers of voxels, explored voxels and occupied voxels (in O) in any
+  axis-aligned box of voxels, O(1) per box from 3-D summed-area tables (Algorithm 2).
+* :meth:`distance_grid`, :meth:`obstacle_distance`, :meth:`nearest_obstacle_point`: the distance
+  field d2(r̂_p, O) of eqs. (3)-(5) and (24), and the nearest obstacle point r_O of eq. (22), from an
+  exact Euclidean distance transform between voxel centres.
+* :meth:`obstacle_points_in_box`: the obstacle points near a segment, for the MPC's collision
+  constraints (17).
+* :class:`MapUpdate`: the voxels whose state changed in the last update, and which of them
+  entered or left O (incremental LPA*).
+
+The summed-area tables and the distance field are derived state: they are rebuilt on first use
+after the map changed, and cached until it changes again.
+
+The map has no clock and does no I/O.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy import ndimage
+
+from tacflight.mapping.grid import VoxelGrid
+from tacflight.mapping.projection import pixel_rays, range_per_depth
+from tacflight.messages import DepthFrame, Pose
+from tacflight.params import CameraParams, MapParams
+
+UNEXPLORED = 0
+"""State of a voxel never observed."""
+FREE = 1
+"""State of an explored voxel that is not occupied."""
+OCCUPIED = 2
+"""State of an explored, occupied voxel: a member of O."""
+
+_EMPTY = np.zeros(0, dtype=np.int64)
+_EMPTY.setflags(write=False)
+
+
+@dataclass(frozen=True)
+class MapUpdate:
+    """What one map update changed.
+
+    ``changed``: flat (C-order) indices, shape (K,), of voxels whose state changed.
+    ``occupied_added`` / ``occupied_removed``: the flat indices among them that entered / left O.
+    ``n_rays``: pixels that carried a measurement; ``n_hits``: rays that ended inside V.
+    """
+
+    changed: np.ndarray
+    occupied_added: np.ndarray
+    occupied_removed: np.ndarray
+    n_rays: int = 0
+    n_hits: int = 0
+
+
+@dataclass(frozen=True)
+class _CameraCache:
+    """Per-camera constants: pixel rays, range per depth, the border rays."""
+
+    rays: np.ndarray  # (H, W, 3) camera axes, x = 1
+    ray_y: np.ndarray  # (H*W,) float32, the rays' y components
+    ray_z: np.ndarray  # (H*W,) float32, the rays' z components
+    range_scale: np.ndarray  # (H, W)
+    far_corners: np.ndarray  # (4, 3) corner rays scaled to depth max_range, camera axes
+
+
+class VoxelMap:
+    """The voxel map over the box V given by ``params.bounds_min_m`` .. ``bounds_max_m``.
+
+    V is covered by a :class:`VoxelGrid` of ``params.voxel_size_m`` voxels from
+    ``bounds_min_m``; the maximum corner is rounded up to whole voxels.
+    """
+
+    def __init__(self, params: MapParams) -> None:
+        if params.bounds_min_m is None:
+            raise ValueError("map.bounds_min_m is not set: the map needs the volume V")
+        if params.bounds_max_m is None:
+            raise ValueError("map.bounds_max_m is not set: the map needs the volume V")
+        self.params = params
+        self.grid = VoxelGrid.covering(
+            params.bounds_min_m, params.bounds_max_m, params.voxel_size_m
+        )
+        shape = self.grid.shape
+        self._log_odds = np.zeros(shape, dtype=np.float32)
+        self._state = np.zeros(shape, dtype=np.uint8)
+        self._mark = np.zeros(self.grid.n_voxels, dtype=bool)  # scratch, always all False
+        self._version = 0
+        self._cameras: dict[CameraParams, _CameraCache] = {}
+        # Derived state, rebuilt on first use after a change: (version, tables).
+        self._sat: tuple[int, np.ndarray, np.ndarray] = (-1, _EMPTY, _EMPTY)
+        self._edt: tuple[int, np.ndarray, np.ndarray] = (-1, _EMPTY, _EMPTY)
+
+    # ---------------------------------------------------------------------------------------
+    # State
+    # ---------------------------------------------------------------------------------------
+
+    @property
+    def shape(self) -> tuple[int, int, int]:
+        """Number of voxels along x, y, z."""
+        return self.grid.shape
+
+    @property
+    def voxel_size_m(self) -> float:
+        """Voxel edge [m]."""
+        return self.grid.voxel_size_m
+
+    @property
+    def version(self) -> int:
+        """Incremented by every update that changed the state of at least one voxel."""
+        return self._version
+
+    @property
+    def state(self) -> np.ndarray:
+        """Voxel states (nx, ny, nz) uint8: UNEXPLORED, FREE or OCCUPIED. Read-only view."""
+        view = self._state.view()
+        view.setflags(write=False)
+        return view
+
+    @property
+    def occupied(self) -> np.ndarray:
+        """O as a boolean grid (nx, ny, nz): explored and occupied. A new array."""
+        return self._state == OCCUPIED
+
+    @property
+    def explored(self) -> np.ndarray:
+        """V_explored as a boolean grid (nx, ny, nz). A new array."""
+        return self._state != UNEXPLORED
+
+    @property
+    def log_odds(self) -> np.ndarray:
+        """Occupancy log-odds (nx, ny, nz) float32 (0 where unexplored). Read-only view."""
+        view = self._log_odds.view()
+        view.setflags(write=False)
+        return view
+
+    def counts(self) -> tuple[int, int, int]:
+        """(voxels, explored voxels, occupied voxels in O) over the whole of V."""
+        explored = int(np.count_nonzero(self._state))
+        occupied = int(np.count_nonzero(self._state == OCCUPIED))
+        return self.grid.n_voxels, explored, occupied
+
+    # ---------------------------------------------------------------------------------------
+    # Updates
+    # ---------------------------------------------------------------------------------------
+
+    def integrate(self, frame: DepthFrame, pose: Pose) -> MapUpdate:
+        """Ray-cast one depth frame taken from ``pose`` into the map.
+
+        ``frame.depth_m`` (H, W), float32 or float64, metres along the optical axis; NaN or +inf
+        where nothing was hit within range. ``pose``: the camera's pose in the world (ENU),
+        with the body's axes (x the optical axis, y left, z up); it must lie inside V.
+
+        Raises ``ValueError`` naming the problem, with the map unchanged, for a frame of the
+        wrong shape or dtype, negative depths, a non-finite or non-unit quaternion, a
+        non-finite position or a position outside V.
+        """
+        depth, camera = self._validated(frame, pose)
+        cache = self._camera_cache(camera)
+        rotation = pose.rotation()
+        origin = np.asarray(pose.position_enu_m, dtype=float)
+
+        with np.errstate(invalid="ignore"):
+            ranges = depth * cache.range_scale
+            finite = np.isfinite(depth)
+            measured = finite & (depth > 0) & (ranges >= camera.min_range_m)
+            hit = measured & (ranges <= camera.max_range_m)
+            no_return = ~finite | (measured & ~hit)
+        # Free range per pixel: up to the hit, or up to max range when there is no return.
+        free_range = np.zeros(depth.shape, dtype=np.float64)
+        free_range[hit] = ranges[hit]
+        free_range[no_return] = camera.max_range_m
+        n_rays = int(np.count_nonzero(hit | no_return))
+
+        hit_flat = self._hit_voxels(cache, depth, ranges, hit, rotation, origin)
+        mark = self._mark
+        mark[hit_flat] = True
+        try:
+            free_flat = self._free_voxels(camera, cache, free_range, rotation, origin)
+            free_flat = free_flat[~mark[free_flat]]
+        finally:
+            mark[hit_flat] = False
+        update = self._apply(hit_flat, free_flat)
+        return MapUpdate(
+            update.changed,
+            update.occupied_added,
+            update.occupied_removed,
+            n_rays=n_rays,
+            n_hits=int(np.count_nonzero(hit)),
+        )
+
+    def set_state(self, ijk: np.ndarray, state: int) -> MapUpdate:
+        """Set voxels (N, 3) to ``state`` (UNEXPLORED, FREE or OCCUPIED) directly.
+
+        For tests, hand-built maps and checkpoints. The log-odds becomes the clamp value on the
+        state's side (0 for UNEXPLORED). Raises ``ValueError`` for an index outside the grid or
+        an unknown state, with the map unchanged.
+        """
+        if state not in (UNEXPLORED, FREE, OCCUPIED):
+            raise ValueError(f"unknown voxel state {state!r}")
+        ijk = np.asarray(ijk, dtype=np.int64).reshape(-1, 3)
+        if not np.all(self.grid.in_bounds(ijk)):
+            bad = ijk[~self.grid.in_bounds(ijk)][0]
+            raise ValueError(f"voxel index {bad.tolist()} is outside the grid {self.shape}")
+        flat = np.unique(self.grid.flat(ijk))
+        before = self._state.reshape(-1)[flat].copy()
+        value = {
+            UNEXPLORED: 0.0,
+            FREE: self.params.log_odds_min,
+            OCCUPIED: self.params.log_odds_max,
+        }[state]
+        self._log_odds.reshape(-1)[flat] = value
+        self._state.reshape(-1)[flat] = state
+        return self._changes(flat, before)
+
+    def _validated(self, frame: DepthFrame, pose: Pose) -> tuple[np.ndarray, CameraParams]:
+        if not isinstance(frame, DepthFrame):
+            raise ValueError(f"frame must be a DepthFrame, got {type(frame).__name__}")
+        camera = frame.camera
+        if not isinstance(camera, CameraParams):
+            raise ValueError(f"frame.camera must be CameraParams, got {type(camera).__name__}")
+        depth = frame.depth_m
+        if not isinstance(depth, np.ndarray):
+            raise ValueError(f"frame.depth_m must be a numpy array, got {type(depth).__name__}")
+        if depth.dtype not in (np.float32, np.float64):
+            raise ValueError(f"frame.depth_m must be float32 or float64, got {depth.dtype}")
+        expected = (camera.height_px, camera.width_px)
+        if depth.shape != expected:
+            raise ValueError(
+                f"frame.depth_m has shape {depth.shape}, the camera gives (height, width) "
+                f"{expected}"
+            )
+        with np.errstate(invalid="ignore"):
+            negative = int(np.count_nonzero(depth < 0))
+        if negative:
+            raise ValueError(f"frame.depth_m has {negative} negative depths")
+        pose.validate()
+        position = np.asarray(pose.position_enu_m, dtype=float)
+        if not bool(self.grid.contains(position[None, :])[0]):
+            raise ValueError(
+                f"pose position {position.tolist()} is outside the map volume "
+                f"{self.grid.origin.tolist()} .. {self.grid.max_corner.tolist()}"
+            )
+        return depth, camera
+
+    def _camera_cache(self, camera: CameraParams) -> _CameraCache:
+        cache = self._cameras.get(camera)
+        if cache is None:
+            rays = pixel_rays(camera)
+            corners = rays[[0, 0, -1, -1], [0, -1, 0, -1]] * camera.max_range_m
+            cache = _CameraCache(
+                rays,
+                rays[..., 1].astype(np.float32).reshape(-1),
+                rays[..., 2].astype(np.float32).reshape(-1),
+                range_per_depth(camera),
+                corners,
+            )
+            self._cameras[camera] = cache
+        return cache
+
+    def _hit_voxels(
+        self,
+        cache: _CameraCache,
+        depth: np.ndarray,
+        ranges: np.ndarray,
+        hit: np.ndarray,
+        rotation: np.ndarray,
+        origin: np.ndarray,
+    ) -> np.ndarray:
+        """Flat indices (unique) of the voxels the rays end in, inside V."""
+        if not hit.any():
+            return _EMPTY
+        grid = self.grid
+        inv_h = 1.0 / grid.voxel_size_m
+        # Column-wise over all pixels, in voxel units and float32 (exact to ~1e-5 voxel over a
+        # thousand voxels); cheaper than gathering the hit pixels' rays first.
+        with np.errstate(invalid="ignore"):
+            t = (depth * (1.0 + self.params.hit_offset_m / ranges)).astype(np.float32).reshape(-1)
+        start = (origin - grid.origin) * inv_h
+        ok = hit.reshape(-1).copy()
+        cells = []
+        for a in range(3):
+            r = rotation[a] * inv_h
+            q = cache.ray_y * np.float32(r[1])
+            q += cache.ray_z * np.float32(r[2])
+            q += np.float32(r[0])
+            q *= t
+            q += np.float32(start[a])
+            with np.errstate(invalid="ignore"):
+                cell = np.floor(q, out=q)
+                ok &= (cell >= 0) & (cell < grid.shape[a])
+            cells.append(cell)
+        if not ok.any():
+            return _EMPTY
+        i, j, k = (c[ok].astype(np.int64) for c in cells)
+        flat = (i * grid.shape[1] + j) * grid.shape[2] + k
+        mark = self._mark
+        mark[flat] = True
+        unique = np.flatnonzero(mark)
+        mark[unique] = False
+        return unique
+
+    def _free_voxels(
+        self,
+        camera: CameraParams,
+        cache: _CameraCache,
+        free_range: np.ndarray,
+        rotation: np.ndarray,
+        origin: np.ndarray,
+    ) -> np.ndarray:
+        """Flat indices of the voxels of the frustum that some ray passes before its end."""
+        grid = self.grid
+        h = grid.voxel_size_m
+        r_max = camera.max_range_m
+        # The pyramid with its far plane at depth max_range contains every point in range.
+        corners = np.vstack([np.zeros(3), cache.far_corners]) @ rotation.T + origin
+        lo = np.maximum(corners.min(axis=0), origin - r_max)
+        hi = np.minimum(corners.max(axis=0), origin + r_max)
+        lo_ijk = np.maximum(np.floor((lo - grid.origin) / h).astype(np.int64) - 1, 0)
+        hi_ijk = np.minimum(
+            np.floor((hi - grid.origin) / h).astype(np.int64) + 2, np.asarray(grid.shape)
+        )
+        if np.any(hi_ijk <= lo_ijk):
+            return _EMPTY
+        axes = [
+            grid.origin[a] + (np.arange(lo_ijk[a], hi_ijk[a]) + 0.5) * h - origin[a]
+            for a in range(3)
+        ]
+        # Camera-frame coordinates of every candidate centre, x = R^T (c - t), by broadcasting.
+        rt = rotation.T
+        cam = [
+            rt[row, 0] * axes[0][:, None, None]
+            + rt[row, 1] * axes[1][None, :, None]
+            + rt[row, 2] * axes[2][None, None, :]
+            for row in range(3)
+        ]
+        x, y, z = (c.reshape(-1) for c in cam)
+        dist = np.sqrt(x * x + y * y + z * z)
+        # Centres behind the camera or beyond range can't be missed; half a voxel of slack in
+        # x keeps the voxels the camera sits in or next to.
+        keep = np.flatnonzero((x > -0.5 * h) & (dist < r_max))
+        x, y, z, dist = x[keep], y[keep], z[keep], dist[keep]
+        fx = camera.fx_px
+        with np.errstate(divide="ignore", invalid="ignore"):
+            inv = 1.0 / np.maximum(x, 1e-9)
+            u = np.rint(camera.cx_px - fx * y * inv)
+            v = np.rint(camera.cy_px - fx * z * inv)
+        width, height = camera.width_px, camera.height_px
+        inside = (u >= 0) & (u < width) & (v >= 0) & (v < height) & (x > 0)
+        uc = np.clip(u, 0, width - 1).astype(np.int64)
+        vc = np.clip(v, 0, height - 1).astype(np.int64)
+        # Centres outside the image: keep the voxel when the border ray through the clamped pixel
+        # passes within it (its closest point to the centre lies inside the cube).
+        outside = np.flatnonzero(~inside)
+        if outside.size:
+            p = np.stack([x[outside], y[outside], z[outside]], axis=-1)
+            ray = cache.rays[vc[outside], uc[outside]]
+            s = np.einsum("ij,ij->i", ray, p) / np.einsum("ij,ij->i", ray, ray)
+            offset_world = (ray * np.maximum(s, 0.0)[:, None] - p) @ rotation.T
+            inside[outside] = np.max(np.abs(offset_world), axis=1) <= 0.5 * h
+        free = inside & (dist < free_range[vc, uc])
+        sel = keep[free]
+        # Local index into the candidate box -> flat index into the grid.
+        n1, n2 = hi_ijk[1] - lo_ijk[1], hi_ijk[2] - lo_ijk[2]
+        i = sel // (n1 * n2) + lo_ijk[0]
+        rem = sel % (n1 * n2)
+        j = rem // n2 + lo_ijk[1]
+        k = rem % n2 + lo_ijk[2]
+        return (i * grid.shape[1] + j) * grid.shape[2] + k
+
+    def _apply(self, hit_flat: np.ndarray, free_flat: np.ndarray) -> MapUpdate:
+        """Add the log-odds of one frame's hits and misses; return what changed."""
+        p = self.params
+        log_odds = self._log_odds.reshape(-1)
+        state = self._state.reshape(-1)
+        touched = np.concatenate([hit_flat, free_flat])
+        before = state[touched].copy()
+        if free_flat.size:
+            log_odds[free_flat] = np.maximum(log_odds[free_flat] + p.log_odds_miss, p.log_odds_min)
+        if hit_flat.size:
+            log_odds[hit_flat] = np.minimum(log_odds[hit_flat] + p.log_odds_hit, p.log_odds_max)
+        state[touched] = np.where(log_odds[touched] > 0, OCCUPIED, FREE)
+        return self._changes(touched, before)
+
+    def _changes(self, flat: np.ndarray, before: np.ndarray) -> MapUpdate:
+        after = self._state.reshape(-1)[flat]
+        moved = before != after
+        if not moved.any():
+            return MapUpdate(_EMPTY, _EMPTY, _EMPTY)
+        self._version += 1
+        changed = flat[moved]
+        was, now = before[moved], after[moved]
+        return MapUpdate(
+            changed,
+            changed[(now == OCCUPIED) & (was != OCCUPIED)],
+            changed[(was == OCCUPIED) & (now != OCCUPIED)],
+        )
+
+    # ---------------------------------------------------------------------------------------
+    # Box counts (Algorithm 2)
+    # ---------------------------------------------------------------------------------------
+
+    def _tables(self) -> tuple[np.ndarray, np.ndarray]:
+        if self._sat[0] != self._version:
+            self._sat = (
+                self._version,
+                _summed_area(self._state != UNEXPLORED),
+                _summed_area(self._state == OCCUPIED),
+            )
+        return self._sat[1], self._sat[2]
+
+    def box_counts(
+        self, lo_ijk: np.ndarray, hi_ijk: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Voxel, explored and occupied (in O) counts in half-open boxes of voxel indices.
+
+        ``lo_ijk``, ``hi_ijk``: (3,) or (M, 3) integer corners, box = [lo, hi) on each axis,
+        clipped to the grid. Returns three int64 arrays (M,) (shape () for a single box): the
+        number of voxels, of explored voxels and of voxels in O. O(1) per box.
+        """
+        sat_e, sat_o = self._tables()
+        shape = np.asarray(self.grid.shape)
+        lo = np.clip(np.asarray(lo_ijk, dtype=np.int64), 0, shape)
+        hi = np.clip(np.asarray(hi_ijk, dtype=np.int64), 0, shape)
+        hi = np.maximum(hi, lo)
+        total = np.prod(hi - lo, axis=-1)
+        return total, _box_sum(sat_e, lo, hi), _box_sum(sat_o, lo, hi)
+
+    # ---------------------------------------------------------------------------------------
+    # Distance field (eqs. 3-5, 22, 24) and obstacle points (17)
+    # ---------------------------------------------------------------------------------------
+
+    def _distance_field(self) -> tuple[np.ndarray, np.ndarray]:
+        if self._edt[0] != self._version:
+            occupied = self._state == OCCUPIED
+            if occupied.any():
+                distance, nearest = ndimage.distance_transform_edt(
+                    ~occupied, sampling=self.grid.voxel_size_m, return_indices=True
+                )
+                nearest = np.moveaxis(nearest, 0, -1)
+            else:
+                distance = np.full(self.grid.shape, np.inf)
+                nearest = np.full((*self.grid.shape, 3), -1, dtype=np.int32)
+            distance.setflags(write=False)
+            nearest.setflags(write=False)
+            self._edt = (self._version, distance, nearest)
+        return self._edt[1], self._edt[2]
+
+    def distance_grid(self) -> np.ndarray:
+        """d2(r̂_p, O) (nx, ny, nz) [m]: from each voxel centre to the nearest O voxel centre.
+
+        0 in O, +inf everywhere when O is empty. Read-only; recomputed on first use after a
+        change (an exact Euclidean distance transform).
+        """
+        return self._distance_field()[0]
+
+    def nearest_obstacle_index_grid(self) -> np.ndarray:
+        """Voxel index (nx, ny, nz, 3) of the nearest O voxel of each voxel; -1 if O is empty."""
+        return self._distance_field()[1]
+
+    def _clamped_index(self, points_m: np.ndarray) -> np.ndarray:
+        ijk = self.grid.index_of(np.asarray(points_m, dtype=float).reshape(-1, 3))
+        return np.clip(ijk, 0, np.asarray(self.grid.shape) - 1)
+
+    def nearest_obstacle_point(self, points_m: np.ndarray) -> np.ndarray:
+        """r_O of eq. (22): centre (N, 3) [m] of the O voxel nearest to each point's voxel.
+
+        ``points_m``: (N, 3) ENU [m]; a point outside V uses the nearest voxel of V. NaN rows
+        when O is empty.
+        """
+        _, nearest = self._distance_field()
+        ijk = self._clamped_index(points_m)
+        idx = nearest[ijk[:, 0], ijk[:, 1], ijk[:, 2]]
+        out = self.grid.center_of(idx)
+        out[idx[:, 0] < 0] = np.nan
+        return out
+
+    def obstacle_distance(self, points_m: np.ndarray) -> np.ndarray:
+        """Distance (N,) [m] from each point (N, 3) to :meth:`nearest_obstacle_point`.
+
+        +inf when O is empty.
+        """
+        points = np.asarray(points_m, dtype=float).reshape(-1, 3)
+        nearest = self.nearest_obstacle_point(points)
+        d = np.linalg.norm(points - nearest, axis=1)
+        return np.where(np.isnan(d), np.inf, d)
+
+    def obstacle_points_in_box(self, lo_m: np.ndarray, hi_m: np.ndarray) -> np.ndarray:
+        """Centres (K, 3) [m] of the O voxels whose centre lies in the box ``lo_m``..``hi_m``."""
+        grid = self.grid
+        h = grid.voxel_size_m
+        lo = np.clip(np.ceil((np.asarray(lo_m) - grid.origin) / h - 0.5), 0, grid.shape)
+        hi = np.clip(np.floor((np.asarray(hi_m) - grid.origin) / h - 0.5) + 1, 0, grid.shape)
+        lo, hi = lo.astype(np.int64), hi.astype(np.int64)
+        if np.any(hi <= lo):
+            return np.zeros((0, 3))
+        block = self._state[lo[0] : hi[0], lo[1] : hi[1], lo[2] : hi[2]] == OCCUPIED
+        return grid.center_of(np.argwhere(block) + lo)
+
+
+def _summed_area(mask: np.ndarray) -> np.ndarray:
+    """3-D summed-area table (nx+1, ny+1, nz+1) of a boolean grid, with a zero border."""
+    table = np.zeros(tuple(s + 1 for s in mask.shape), dtype=np.int64)
+    table[1:, 1:, 1:] = mask.cumsum(axis=0, dtype=np.int64).cumsum(axis=1).cumsum(axis=2)
+    return table
+
+
+def _box_sum(table: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """Sums over half-open boxes [lo, hi) from a summed-area table (inclusion-exclusion)."""
+    x0, y0, z0 = lo[..., 0], lo[..., 1], lo[..., 2]
+    x1, y1, z1 = hi[..., 0], hi[..., 1], hi[..., 2]
+    return (
+        table[x1, y1, z1]
+        - table[x0, y1, z1]
+        - table[x1, y0, z1]
+        - table[x1, y1, z0]
+        + table[x0, y0, z1]
+        + table[x0, y1, z0]
+        + table[x1, y0, z0]
+        - table[x0, y0, z0]
+    )

@@ -1,0 +1,212 @@
+"""VoxelMap: integration against hand-computed frames, log-odds overrides, bad input."""
+
+import math
+
+import numpy as np
+import pytest
+
+from tacflight.mapping import FREE, OCCUPIED, UNEXPLORED, VoxelMap
+from tacflight.messages import DepthFrame, Pose
+from tacflight.params import CameraParams, MapParams
+
+CAMERA = CameraParams(width_px=64, height_px=48, hfov_deg=90.0, max_range_m=8.0)
+
+
+def make_map(lo=(0.0, 0.0, 0.0), hi=(10.0, 6.0, 3.0), voxel=0.2) -> VoxelMap:
+    return VoxelMap(MapParams(voxel_size_m=voxel, bounds_min_m=lo, bounds_max_m=hi))
+
+
+def wall_frame(depth_m: float, camera: CameraParams = CAMERA) -> DepthFrame:
+    """A fronto-parallel wall ``depth_m`` ahead: every pixel has the same depth."""
+    return DepthFrame(np.full((camera.height_px, camera.width_px), depth_m, np.float32), camera)
+
+
+def empty_frame(camera: CameraParams = CAMERA) -> DepthFrame:
+    return DepthFrame(np.full((camera.height_px, camera.width_px), np.nan, np.float32), camera)
+
+
+def voxel_state(m: VoxelMap, point) -> int:
+    ijk = m.grid.index_of(np.asarray(point, dtype=float)[None, :])[0]
+    return int(m.state[tuple(ijk)])
+
+
+def test_wall_ahead_marks_its_layer_occupied_and_the_space_before_it_free() -> None:
+    m = make_map()
+    pose = Pose.from_yaw([1.1, 3.1, 1.5], 0.0)
+    update = m.integrate(wall_frame(4.0), pose)
+    occupied = np.argwhere(m.state == OCCUPIED)
+    # The wall is the plane x = 5.1, inside voxel layer i = 25 (5.0 .. 5.2).
+    assert set(occupied[:, 0].tolist()) == {25}
+    # At 4 m with a 90° x 73.7° field of view the wall spans y in [-0.9, 7.1] and z in [-1.5, 4.5]:
+    # the whole cross-section of V.
+    assert len(occupied) == m.shape[1] * m.shape[2]
+    assert update.occupied_added.size == len(occupied)
+    assert voxel_state(m, [3.1, 3.1, 1.5]) == FREE
+    assert voxel_state(m, [5.0 - 0.1, 3.1, 1.5]) == FREE
+    assert voxel_state(m, [5.3, 3.1, 1.5]) == UNEXPLORED  # behind the wall
+    assert voxel_state(m, [0.5, 3.1, 1.5]) == UNEXPLORED  # behind the camera
+    # Outside the horizontal field of view (45° half angle) near the camera.
+    assert voxel_state(m, [1.5, 5.5, 1.5]) == UNEXPLORED
+    assert voxel_state(m, [4.9, 5.5, 1.5]) == FREE
+    # Everything explored is free except the wall; all of it lies in front of the wall.
+    explored = np.argwhere(m.state == FREE)
+    assert explored[:, 0].max() == 24
+    assert update.changed.size == np.count_nonzero(m.state)
+
+
+def test_the_same_frame_again_changes_nothing() -> None:
+    m = make_map()
+    pose = Pose.from_yaw([1.1, 3.1, 1.5], 0.0)
+    m.integrate(wall_frame(4.0), pose)
+    version = m.version
+    update = m.integrate(wall_frame(4.0), pose)
+    assert update.changed.size == 0
+    assert m.version == version
+
+
+def test_yawed_camera_sees_a_wall_along_y() -> None:
+    m = make_map()
+    pose = Pose.from_yaw([5.1, 1.1, 1.5], math.pi / 2)  # facing +y
+    m.integrate(wall_frame(3.0), pose)
+    occupied = np.argwhere(m.state == OCCUPIED)
+    assert set(occupied[:, 1].tolist()) == {20}  # y = 4.1 lies in 4.0 .. 4.2
+    assert voxel_state(m, [5.1, 3.0, 1.5]) == FREE
+
+
+def test_camera_looking_down_sees_the_floor() -> None:
+    m = make_map()
+    pose = Pose.from_yaw([5.1, 3.1, 2.05], 0.0, pitch_rad=math.pi / 2)
+    m.integrate(wall_frame(1.55), pose)  # floor plane z = 0.5
+    occupied = np.argwhere(m.state == OCCUPIED)
+    assert set(occupied[:, 2].tolist()) == {2}
+    assert voxel_state(m, [5.1, 3.1, 1.0]) == FREE
+    assert voxel_state(m, [5.1, 3.1, 0.3]) == UNEXPLORED
+
+
+def test_no_return_clears_up_to_max_range_only() -> None:
+    m = make_map(hi=(12.0, 6.0, 3.0))
+    pose = Pose.from_yaw([1.1, 3.1, 1.5], 0.0)
+    update = m.integrate(empty_frame(), pose)
+    assert update.occupied_added.size == 0
+    assert not m.occupied.any()
+    assert voxel_state(m, [1.1 + 7.7, 3.1, 1.5]) == FREE
+    assert voxel_state(m, [1.1 + 8.3, 3.1, 1.5]) == UNEXPLORED
+    # A finite depth beyond max range is no return as well.
+    m2 = make_map(hi=(12.0, 6.0, 3.0))
+    m2.integrate(wall_frame(9.5), pose)
+    np.testing.assert_array_equal(m2.state, m.state)
+
+
+def test_zero_depth_carries_no_measurement() -> None:
+    m = make_map()
+    update = m.integrate(wall_frame(0.0), Pose.from_yaw([1.1, 3.1, 1.5], 0.0))
+    assert update.n_rays == 0
+    assert not m.explored.any()
+
+
+def test_an_obstacle_seen_through_turns_free_after_enough_misses() -> None:
+    params = MapParams(bounds_min_m=(0, 0, 0), bounds_max_m=(12, 6, 3))
+    m = VoxelMap(params)
+    pose = Pose.from_yaw([1.1, 3.1, 1.5], 0.0)
+    m.integrate(wall_frame(4.0), pose)
+    wall = np.flatnonzero(m.occupied.reshape(-1))
+    # The number of misses that undo one hit follows from the log-odds parameters.
+    needed = math.floor(-params.log_odds_hit / params.log_odds_miss) + 1
+    for n in range(1, needed + 1):
+        update = m.integrate(empty_frame(), pose)
+        if n < needed:
+            assert update.occupied_removed.size == 0
+            assert m.occupied.reshape(-1)[wall].all()
+        else:
+            np.testing.assert_array_equal(np.sort(update.occupied_removed), wall)
+            assert not m.occupied.any()
+
+
+def test_hit_wins_over_miss_within_one_frame() -> None:
+    """A voxel that some rays end in while another ray passes through it counts as hit only.
+
+    The camera at y = 3.0 sees a near wall (depth 1.95, plane x = 3.05) in the image columns
+    u < 30 (camera y >= 0.152 m at that depth) and a far wall beyond. Voxel
+    [3.0, 3.2]^2 x [1.4, 1.6] holds near-wall hits at y in (3.152, 3.2), while the ray through
+    its centre (column 30) goes on to the far wall.
+    """
+    params = MapParams(bounds_min_m=(0, 0, 0), bounds_max_m=(10, 6, 3))
+    m = VoxelMap(params)
+    depth = np.full((CAMERA.height_px, CAMERA.width_px), 4.0, np.float32)
+    depth[:, :30] = 1.95
+    m.integrate(DepthFrame(depth, CAMERA), Pose.from_yaw([1.1, 3.0, 1.5], 0.0))
+    ijk = tuple(m.grid.index_of(np.array([[3.1, 3.1, 1.5]]))[0])
+    assert m.state[ijk] == OCCUPIED
+    assert m.log_odds[ijk] == pytest.approx(params.log_odds_hit)
+    # Its neighbour towards -y holds no hit and is passed: a miss.
+    assert voxel_state(m, [3.1, 2.9, 1.5]) == FREE
+
+
+def test_set_state_and_its_update() -> None:
+    m = make_map()
+    ijk = np.array([[1, 2, 3], [4, 5, 6]])
+    update = m.set_state(ijk, OCCUPIED)
+    assert sorted(update.occupied_added.tolist()) == sorted(m.grid.flat(ijk).tolist())
+    update = m.set_state(ijk[:1], FREE)
+    assert update.occupied_removed.tolist() == [int(m.grid.flat(ijk[:1])[0])]
+    with pytest.raises(ValueError, match="outside the grid"):
+        m.set_state(np.array([[100, 0, 0]]), FREE)
+
+
+def snapshot(m: VoxelMap):
+    return m.state.copy(), m.log_odds.copy(), m.version
+
+
+@pytest.mark.parametrize(
+    ("frame", "pose", "match"),
+    [
+        (wall_frame(4.0, CameraParams(width_px=32, height_px=24)), None, None),
+        (DepthFrame(np.full((48, 64), 4.0, np.float32), CAMERA), None, None),
+    ],
+)
+def test_good_frames_are_accepted(frame, pose, match) -> None:
+    make_map().integrate(frame, pose or Pose.from_yaw([1.1, 3.1, 1.5], 0.0))
+
+
+BAD_CASES = [
+    (DepthFrame(np.full((47, 64), 4.0, np.float32), CAMERA), None, "shape"),
+    (DepthFrame(np.full((48, 64), 4, np.int16), CAMERA), None, "float32 or float64"),
+    (DepthFrame(np.full((48, 64), -1.0, np.float32), CAMERA), None, "negative"),
+    (DepthFrame([[1.0]], CAMERA), None, "numpy array"),  # type: ignore[arg-type]
+    (wall_frame(4.0), Pose(np.array([1.1, 3.1, 1.5]), np.array([np.nan, 0, 0, 0])), "finite"),
+    (wall_frame(4.0), Pose(np.array([1.1, 3.1, 1.5]), np.array([0.9, 0, 0, 0])), "unit"),
+    (wall_frame(4.0), Pose(np.array([1.1, np.inf, 1.5]), np.array([1.0, 0, 0, 0])), "finite"),
+    (wall_frame(4.0), Pose.from_yaw([-1.0, 3.1, 1.5], 0.0), "outside the map volume"),
+    (wall_frame(4.0), Pose(np.array([1.1, 3.1]), np.array([1.0, 0, 0, 0])), "shape"),
+]
+
+
+@pytest.mark.parametrize(("frame", "pose", "match"), BAD_CASES)
+def test_bad_input_is_rejected_and_the_map_is_unchanged(frame, pose, match) -> None:
+    m = make_map()
+    good_pose = Pose.from_yaw([1.1, 3.1, 1.5], 0.0)
+    m.integrate(wall_frame(3.0), good_pose)
+    before = snapshot(m)
+    with pytest.raises(ValueError, match=match):
+        m.integrate(frame, pose or good_pose)
+    after = snapshot(m)
+    np.testing.assert_array_equal(before[0], after[0])
+    np.testing.assert_array_equal(before[1], after[1])
+    assert before[2] == after[2]
+
+
+def test_map_needs_bounds() -> None:
+    with pytest.raises(ValueError, match="map.bounds_min_m"):
+        VoxelMap(MapParams())
+
+
+def test_resolution_does_not_change_the_map_much() -> None:
+    """The default 160x120 camera maps a wall like 640x480 does (the reason for the default)."""
+    pose = Pose.from_yaw([1.1, 3.1, 1.5], 0.3)
+    small, large = make_map(), make_map()
+    small.integrate(wall_frame(4.0, CameraParams()), pose)
+    large.integrate(wall_frame(4.0, CameraParams(width_px=640, height_px=480)), pose)
+    for state in (FREE, OCCUPIED):
+        a, b = small.state == state, large.state == state
+        iou = np.count_nonzero(a & b) / np.count_nonzero(a | b)
+        assert iou > 0.97, (state, iou)
