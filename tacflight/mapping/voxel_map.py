@@ -93,9 +93,9 @@ class _CameraCache:
     """Per-camera constants: pixel rays, range per depth, the border rays."""
 
     rays: np.ndarray  # (H, W, 3) camera axes, x = 1
-    ray_y: np.ndarray  # (H*W,) float32, the rays' y components
-    ray_z: np.ndarray  # (H*W,) float32, the rays' z components
-    range_scale: np.ndarray  # (H, W)
+    rays_t: np.ndarray  # (3, H*W) float32, the same rays as columns
+    range_scale: np.ndarray  # (H*W,) float32, range per metre of depth
+    offset_per_depth: np.ndarray  # (H*W,) float32, hit offset along the ray in depth units
     far_corners: np.ndarray  # (4, 3) corner rays scaled to depth max_range, camera axes
 
 
@@ -115,6 +115,11 @@ class VoxelMap:
         self.grid = VoxelGrid.covering(
             params.bounds_min_m, params.bounds_max_m, params.voxel_size_m
         )
+        if self.grid.n_voxels >= 2**31:
+            raise ValueError(
+                f"map.voxel_size_m {params.voxel_size_m} gives {self.grid.n_voxels} voxels over V; "
+                "at most 2^31 - 1 are supported"
+            )
         shape = self.grid.shape
         self._log_odds = np.zeros(shape, dtype=np.float32)
         self._state = np.zeros(shape, dtype=np.uint8)
@@ -194,19 +199,18 @@ class VoxelMap:
         rotation = pose.rotation()
         origin = np.asarray(pose.position_enu_m, dtype=float)
 
+        depth = depth.astype(np.float32, copy=False).reshape(-1)
+        max_range = np.float32(camera.max_range_m)
         with np.errstate(invalid="ignore"):
+            # Comparisons with NaN are false: NaN is no return, +inf has an infinite range.
             ranges = depth * cache.range_scale
-            finite = np.isfinite(depth)
-            measured = finite & (depth > 0) & (ranges >= camera.min_range_m)
-            hit = measured & (ranges <= camera.max_range_m)
-            no_return = ~finite | (measured & ~hit)
+            hit = (depth > 0) & (ranges >= np.float32(camera.min_range_m)) & (ranges <= max_range)
+            no_return = np.isnan(depth) | (ranges > max_range)
         # Free range per pixel: up to the hit, or up to max range when there is no return.
-        free_range = np.zeros(depth.shape, dtype=np.float64)
-        free_range[hit] = ranges[hit]
-        free_range[no_return] = camera.max_range_m
-        n_rays = int(np.count_nonzero(hit | no_return))
+        free_range = np.where(hit, ranges, np.where(no_return, max_range, np.float32(0)))
+        n_rays = int(np.count_nonzero(free_range))
 
-        hit_flat = self._hit_voxels(cache, depth, ranges, hit, rotation, origin)
+        hit_flat = self._hit_voxels(cache, depth, hit, rotation, origin)
         mark = self._mark
         mark[hit_flat] = True
         try:
@@ -282,11 +286,12 @@ class VoxelMap:
         if cache is None:
             rays = pixel_rays(camera)
             corners = rays[[0, 0, -1, -1], [0, -1, 0, -1]] * camera.max_range_m
+            scale = range_per_depth(camera).reshape(-1)
             cache = _CameraCache(
                 rays,
-                rays[..., 1].astype(np.float32).reshape(-1),
-                rays[..., 2].astype(np.float32).reshape(-1),
-                range_per_depth(camera),
+                np.ascontiguousarray(rays.reshape(-1, 3).T, dtype=np.float32),
+                scale.astype(np.float32),
+                (self.params.hit_offset_m / scale).astype(np.float32),
                 corners,
             )
             self._cameras[camera] = cache
@@ -296,38 +301,34 @@ class VoxelMap:
         self,
         cache: _CameraCache,
         depth: np.ndarray,
-        ranges: np.ndarray,
         hit: np.ndarray,
         rotation: np.ndarray,
         origin: np.ndarray,
     ) -> np.ndarray:
-        """Flat indices (unique) of the voxels the rays end in, inside V."""
+        """Flat indices (unique) of the voxels the rays end in, inside V.
+
+        ``depth``, ``hit``: (H*W,) float32 depths and the pixels that hit within range.
+        """
         if not hit.any():
             return _EMPTY
         grid = self.grid
         inv_h = 1.0 / grid.voxel_size_m
-        # Column-wise over all pixels, in voxel units and float32 (exact to ~1e-5 voxel over a
-        # thousand voxels); cheaper than gathering the hit pixels' rays first.
+        # All pixels at once, in voxel units and float32 (exact to ~1e-5 voxel over a thousand
+        # voxels): cells = floor(R d t / h + start), with t the depth plus the hit offset.
         with np.errstate(invalid="ignore"):
-            t = (depth * (1.0 + self.params.hit_offset_m / ranges)).astype(np.float32).reshape(-1)
-        start = (origin - grid.origin) * inv_h
-        ok = hit.reshape(-1).copy()
-        cells = []
-        for a in range(3):
-            r = rotation[a] * inv_h
-            q = cache.ray_y * np.float32(r[1])
-            q += cache.ray_z * np.float32(r[2])
-            q += np.float32(r[0])
-            q *= t
-            q += np.float32(start[a])
-            with np.errstate(invalid="ignore"):
-                cell = np.floor(q, out=q)
-                ok &= (cell >= 0) & (cell < grid.shape[a])
-            cells.append(cell)
-        if not ok.any():
+            t = depth + cache.offset_per_depth
+            cells = (rotation * inv_h).astype(np.float32) @ cache.rays_t
+            cells *= t
+            cells += ((origin - grid.origin) * inv_h).astype(np.float32)[:, None]
+            np.floor(cells, out=cells)
+            ok = hit & np.all(cells >= 0, axis=0)
+            ok &= np.all(cells < np.asarray(grid.shape, dtype=np.float32)[:, None], axis=0)
+            # Integer cells of every pixel (garbage where not ok), then keep the ok ones: a
+            # boolean compress of one row is much cheaper than gathering columns of three.
+            i, j, k = cells.astype(np.int32)
+        flat = ((i * grid.shape[1] + j) * grid.shape[2] + k)[ok]
+        if flat.size == 0:
             return _EMPTY
-        i, j, k = (c[ok].astype(np.int64) for c in cells)
-        flat = (i * grid.shape[1] + j) * grid.shape[2] + k
         mark = self._mark
         mark[flat] = True
         unique = np.flatnonzero(mark)
@@ -392,7 +393,7 @@ class VoxelMap:
             s = np.einsum("ij,ij->i", ray, p) / np.einsum("ij,ij->i", ray, ray)
             offset_world = (ray * np.maximum(s, 0.0)[:, None] - p) @ rotation.T
             inside[outside] = np.max(np.abs(offset_world), axis=1) <= 0.5 * h
-        free = inside & (dist < free_range[vc, uc])
+        free = inside & (dist < free_range[vc * width + uc])
         sel = keep[free]
         # Local index into the candidate box -> flat index into the grid.
         n1, n2 = hi_ijk[1] - lo_ijk[1], hi_ijk[2] - lo_ijk[2]
