@@ -317,8 +317,16 @@ class VoxelMap:
         # voxels): cells = floor(R d t / h + start), with t the depth plus the hit offset.
         with np.errstate(invalid="ignore"):
             t = depth + cache.offset_per_depth
-            cells = (rotation * inv_h).astype(np.float32) @ cache.rays_t
-            cells *= t
+            # Row by row rather than one 3x3 @ 3xN product: BLAS would start threads for it,
+            # which costs more than it saves on a loaded 2-core companion computer.
+            m = (rotation * inv_h).astype(np.float32)
+            cells = np.empty_like(cache.rays_t)
+            for a in range(3):
+                row = cells[a]
+                np.multiply(cache.rays_t[1], m[a, 1], out=row)
+                row += cache.rays_t[2] * m[a, 2]
+                row += m[a, 0]
+                row *= t
             cells += ((origin - grid.origin) * inv_h).astype(np.float32)[:, None]
             np.floor(cells, out=cells)
             ok = hit & np.all(cells >= 0, axis=0)
@@ -391,7 +399,8 @@ class VoxelMap:
             p = np.stack([x[outside], y[outside], z[outside]], axis=-1)
             ray = cache.rays[vc[outside], uc[outside]]
             s = np.einsum("ij,ij->i", ray, p) / np.einsum("ij,ij->i", ray, ray)
-            offset_world = (ray * np.maximum(s, 0.0)[:, None] - p) @ rotation.T
+            offset = ray * np.maximum(s, 0.0)[:, None] - p
+            offset_world = np.einsum("ij,kj->ik", offset, rotation)  # no BLAS threads
             inside[outside] = np.max(np.abs(offset_world), axis=1) <= 0.5 * h
         free = inside & (dist < free_range[vc * width + uc])
         sel = keep[free]
