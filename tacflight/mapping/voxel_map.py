@@ -58,6 +58,7 @@ from scipy import ndimage
 
 from tacflight.mapping.grid import VoxelGrid
 from tacflight.mapping.projection import pixel_rays, range_per_depth
+from tacflight.mapping.summed_area import box_sum, summed_area
 from tacflight.messages import DepthFrame, Pose
 from tacflight.params import CameraParams, MapParams
 
@@ -448,8 +449,8 @@ class VoxelMap:
         if self._sat[0] != self._version:
             self._sat = (
                 self._version,
-                _summed_area(self._state != UNEXPLORED),
-                _summed_area(self._state == OCCUPIED),
+                summed_area(self._state != UNEXPLORED),
+                summed_area(self._state == OCCUPIED),
             )
         return self._sat[1], self._sat[2]
 
@@ -468,7 +469,7 @@ class VoxelMap:
         hi = np.clip(np.asarray(hi_ijk, dtype=np.int64), 0, shape)
         hi = np.maximum(hi, lo)
         total = np.prod(hi - lo, axis=-1)
-        return total, _box_sum(sat_e, lo, hi), _box_sum(sat_o, lo, hi)
+        return total, box_sum(sat_e, lo, hi), box_sum(sat_o, lo, hi)
 
     # ---------------------------------------------------------------------------------------
     # Distance field (eqs. 3-5, 22, 24) and obstacle points (17)
@@ -540,26 +541,3 @@ class VoxelMap:
             return np.zeros((0, 3))
         block = self._state[lo[0] : hi[0], lo[1] : hi[1], lo[2] : hi[2]] == OCCUPIED
         return grid.center_of(np.argwhere(block) + lo)
-
-
-def _summed_area(mask: np.ndarray) -> np.ndarray:
-    """3-D summed-area table (nx+1, ny+1, nz+1) of a boolean grid, with a zero border."""
-    table = np.zeros(tuple(s + 1 for s in mask.shape), dtype=np.int64)
-    table[1:, 1:, 1:] = mask.cumsum(axis=0, dtype=np.int64).cumsum(axis=1).cumsum(axis=2)
-    return table
-
-
-def _box_sum(table: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
-    """Sums over half-open boxes [lo, hi) from a summed-area table (inclusion-exclusion)."""
-    x0, y0, z0 = lo[..., 0], lo[..., 1], lo[..., 2]
-    x1, y1, z1 = hi[..., 0], hi[..., 1], hi[..., 2]
-    return (
-        table[x1, y1, z1]
-        - table[x0, y1, z1]
-        - table[x1, y0, z1]
-        - table[x1, y1, z0]
-        + table[x0, y0, z1]
-        + table[x0, y1, z0]
-        + table[x1, y0, z0]
-        - table[x0, y0, z0]
-    )
