@@ -213,6 +213,127 @@ class CameraParams:
 
 
 # --------------------------------------------------------------------------------------------
+# Exploration: Algorithms 1 and 2 (paper II-B) and path planning: LPA* with cost (2)-(5) (II-C)
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class ExplorationParams:
+    """Goal selection (Algorithm 1, eq. 1) over the octree partition of Algorithm 2 (paper II-B).
+
+    Counts are of voxels. "Explored" includes voxels the selector has retired (given up as
+    unobservable, e.g. the interior of a solid obstacle; see ``max_stalled_attempts``).
+    """
+
+    coverage_ratio: float = 0.97
+    """μ1: a partition whose explored ratio is below it is split (Algorithm 2), is a goal
+    candidate (unexplored ratio >= 1 - μ1) and keeps the mission going (Algorithm 1).
+    In (0, 1). Default 0.97 (the paper's)."""
+    proximity_weight: float = 0.5
+    """μ2: weight of the proximal partition's barycenter in eq. (1); 1 - μ2 goes to the
+    partition with the most unexplored voxels. 0 is greedy, 1 proximal. In [0, 1]. Default 0.5."""
+    min_half_edge_m: float = 0.4
+    """μ3: a partition is split only while half its smallest edge is >= μ3 [m]. > 0.
+    Default 0.4 (two voxels of 0.2 m)."""
+    split_min_explored_voxels: int = 50
+    """μ4: a partition is split if it holds >= μ4 explored voxels (or see μ5). Integer >= 0.
+    Default 50."""
+    split_min_occupied_ratio: float = 0.05
+    """μ5: ... or if its ratio of voxels in O is >= μ5. In (0, 1). Default 0.05."""
+    heading_weight: float = 1.0
+    """How much the direction of motion matters when picking the proximal partition
+    (dimensionless, >= 0): a candidate at distance d whose barycenter makes an angle θ with the
+    direction of motion is ranked by d · (1 + w (1 - cos θ)), so with w = 1 one straight ahead
+    counts at its distance, one abeam at twice and one behind at three times. 0 ranks by
+    distance alone. Default 1."""
+    min_progress_voxels: int = 1
+    """A goal attempt that ends with fewer than this many newly explored voxels in its
+    partition counts as stalled. Integer >= 1. Default 1."""
+    max_stalled_attempts: int = 2
+    """After this many stalled attempts on the same partition its unexplored voxels are retired
+    (counted as explored from then on), so hidden volumes such as the inside of a solid
+    obstacle cannot keep the mission going forever. Integer >= 1. Default 2."""
+
+    def __post_init__(self) -> None:
+        check_range("exploration.coverage_ratio", self.coverage_ratio, 0.0, 1.0,
+                    lo_open=True, hi_open=True)
+        check_range("exploration.proximity_weight", self.proximity_weight, 0.0, 1.0)
+        check_positive("exploration.min_half_edge_m", self.min_half_edge_m)
+        _check_int("exploration.split_min_explored_voxels", self.split_min_explored_voxels, 0)
+        check_range("exploration.split_min_occupied_ratio", self.split_min_occupied_ratio,
+                    0.0, 1.0, lo_open=True, hi_open=True)
+        check_nonnegative("exploration.heading_weight", self.heading_weight)
+        _check_int("exploration.min_progress_voxels", self.min_progress_voxels, 1)
+        _check_int("exploration.max_stalled_attempts", self.max_stalled_attempts, 1)
+
+
+@dataclass(frozen=True)
+class PlanningParams:
+    """Path planning: LPA* over the voxel graph with the tactical cost (2)-(5) (paper II-C).
+
+    A voxel is traversable when its d2 to O (centre to centre) is at least
+    :attr:`clearance_m`; the others are blocked. Moving into voxel p costs
+    κ(d2(r̂_p, O)) · |r̂_p - r̂_{p-1}| (eq. 3) with the weighing function κ of eq. (5).
+    """
+
+    vehicle_radius_m: float = 0.25
+    """Radius of the vehicle [m], propellers included. > 0. Default 0.25."""
+    clearance_margin_m: float = 0.0
+    """Extra hard clearance beyond the vehicle's radius [m]. >= 0. Default 0."""
+    shelter_min_m: float = 0.4
+    """μ6: distance to O [m] where the shelter band of κ starts; closer than μ6, κ = 1 (no
+    reward), a soft safety margin. > 0. Default 0.4."""
+    shelter_max_m: float = 2.0
+    """μ7: distance to O [m] where the shelter band ends; κ = 1 beyond. > μ6. Default 2.0."""
+    shelter_cost_min: float = 0.3
+    """μ8: the minimum of κ, reached at (μ6 + μ7) / 2, and the scale of the heuristic (4).
+    Smaller is more tactical (obstacles more attractive); near 1 is reckless. In [0, 1).
+    Default 0.3."""
+    shelter_min_is_hard: bool = False
+    """If true, μ6 also widens the hard clearance: voxels closer to O than μ6 are blocked.
+    Default false."""
+    max_expansions: int = 2_000_000
+    """Expansion budget of one planning call; beyond it the call raises ``PlanTimeout``
+    (the search keeps its state and resumes on the next call). Integer >= 1. Default 2e6."""
+    max_waypoint_spacing_m: float = 1.0
+    """Longest segment between consecutive output waypoints [m]: collinear runs are pruned to
+    their end points, then segments longer than this are split evenly (on the same line, so
+    clearance is kept). 0 disables the split. >= 0. Default 1.0."""
+
+    def __post_init__(self) -> None:
+        check_positive("planning.vehicle_radius_m", self.vehicle_radius_m)
+        check_nonnegative("planning.clearance_margin_m", self.clearance_margin_m)
+        check_positive("planning.shelter_min_m", self.shelter_min_m)
+        check_positive("planning.shelter_max_m", self.shelter_max_m)
+        if not self.shelter_max_m > self.shelter_min_m:
+            _fail("planning.shelter_max_m",
+                  f"must be > planning.shelter_min_m ({self.shelter_min_m!r}), "
+                  f"got {self.shelter_max_m!r}")
+        check_range("planning.shelter_cost_min", self.shelter_cost_min, 0.0, 1.0, hi_open=True)
+        if not isinstance(self.shelter_min_is_hard, bool):
+            _fail("planning.shelter_min_is_hard",
+                  f"must be true or false, got {self.shelter_min_is_hard!r}")
+        _check_int("planning.max_expansions", self.max_expansions, 1)
+        check_nonnegative("planning.max_waypoint_spacing_m", self.max_waypoint_spacing_m)
+
+    @property
+    def clearance_m(self) -> float:
+        """Hard clearance [m] from the vehicle's centre to the nearest point of O: the radius
+        plus the margin, or μ6 if :attr:`shelter_min_is_hard` and it is larger. The planner
+        blocks a voxel whose d2 (centre to centre) is below this plus half a voxel."""
+        clearance = self.vehicle_radius_m + self.clearance_margin_m
+        if self.shelter_min_is_hard:
+            clearance = max(clearance, self.shelter_min_m)
+        return clearance
+
+
+def _check_int(name: str, value: int, lo: int) -> None:
+    """Raise ``ValueError`` naming ``name`` unless ``value`` is an integer >= ``lo``."""
+    if isinstance(value, bool) or not isinstance(value, int) or value < lo:
+        _fail(name, f"must be an integer >= {lo}, got {value!r}")
+
+
+# --------------------------------------------------------------------------------------------
 # The whole configuration and its loader
 # --------------------------------------------------------------------------------------------
 
@@ -223,6 +344,8 @@ class Config:
 
     map: MapParams = field(default_factory=MapParams)
     camera: CameraParams = field(default_factory=CameraParams)
+    exploration: ExplorationParams = field(default_factory=ExplorationParams)
+    planning: PlanningParams = field(default_factory=PlanningParams)
 
 
 def _convert(name: str, value: Any, hint: Any) -> Any:

@@ -16,6 +16,7 @@ from typing import Any
 
 BENCHES = {
     "mapping": "sitl.bench.mapping",
+    "planning": "sitl.bench.planning",
 }
 """Benchmark name -> module."""
 

@@ -1,0 +1,375 @@
+"""Algorithm 1 and eq. (1): goal points from the partition of Algorithm 2 (paper II-B).
+
+Given the leaves {P_i} of :func:`~tacflight.exploration.octree.partition`:
+
+1. The *sufficiently unexplored* partitions P̃ are those with n_unexplored / n ≥ 1 - μ1.
+2. A partition is *accessible* when the planner can reach one of its voxels: some voxel of it
+   lies in the connected component of the vehicle's voxel in the planner's graph (26-connected
+   traversable voxels, unexplored ones included, as LPA* searches them; the same connectivity
+   as :class:`~tacflight.planning.graph.VoxelGraph`). This is counted per partition in O(1)
+   from a summed-area table of the reachable voxels.
+3. Among the accessible sufficiently unexplored partitions (inaccessible ones cannot be
+   reached, so they are not aimed at):
+
+   * **proximal** P_prox, "the closest to the UAV along its direction of motion": with d the
+     distance from the vehicle to a barycenter and θ the angle between the direction of
+     motion u and that barycenter, the one minimising d · (1 + w (1 - cos θ)), w =
+     ``heading_weight`` (w = 1: straight ahead counts at its distance, abeam at twice, behind
+     at three times). Without a direction of motion (zero vector) the nearest one. Ties go to
+     the lower index.
+   * **max** P_max: the one with the most unexplored voxels; ties go to the nearest.
+
+4. Eq. (1): x = μ2 r̂_{P_prox} + (1 - μ2) r̂_{P_max}. The goal is the barycenter of the
+   accessible sufficiently unexplored partition containing x. If x falls in a partition that
+   is not one (explored enough, or inaccessible), the goal partition is the accessible
+   sufficiently unexplored one whose barycenter is nearest to x (ties: lower index).
+5. The goal point is that partition's barycenter, unless its voxel is not reachable or already
+   explored (a barycenter inside a solid obstacle, or in a room corner seen from afar); then it
+   is the centre of the reachable unexplored voxel of the partition nearest the barycenter, or
+   failing that of the nearest reachable voxel.
+
+Coverage (Algorithm 1, line 2): the map is covered when no accessible partition has an explored
+ratio below μ1.
+
+Termination with unobservable volumes (:class:`GoalSelector`): the interior of a solid obstacle
+is never seen, so a partition straddling one may never reach μ1. Each goal is an *attempt* on
+its partition; an attempt ends when a new goal is selected (the goal voxel was mapped, the goal
+became unreachable, or the caller gave up on it). An attempt that added fewer than
+``min_progress_voxels`` explored voxels to its partition is *stalled* (a goal whose voxel is
+already explored when chosen is a stalled attempt at once). After ``max_stalled_attempts``
+stalled attempts on the same box, its unexplored voxels are *retired*: counted as explored by
+Algorithms 1 and 2 from then on. Each retirement removes at least one unexplored voxel from
+play and each non-stalled attempt explores at least one voxel, so the number of goals is finite
+and the loop terminates.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
+
+import numpy as np
+from scipy import ndimage
+
+from tacflight.exploration.octree import Partition, partition
+from tacflight.mapping.grid import VoxelGrid
+from tacflight.mapping.summed_area import box_sum as _box_sum
+from tacflight.mapping.summed_area import summed_area as _summed
+from tacflight.params import ExplorationParams
+
+if TYPE_CHECKING:
+    from tacflight.mapping import VoxelMap
+
+_FULL_26 = np.ones((3, 3, 3), dtype=bool)
+
+
+@dataclass(frozen=True)
+class GoalChoice:
+    """One goal of Algorithm 1.
+
+    ``goal_enu_m``: (3,) the goal point r̂_{P̃,q} [m], ENU. ``goal_voxel``: (3,) its voxel.
+    ``partition_index``: index of P̃ in ``partition``; ``box_lo``/``box_hi``: (3,) its voxel box
+    [lo, hi). ``proximal_index``/``max_index``: P_prox and P_max. ``blend_point_m``: (3,) the
+    point x of eq. (1) [m]. ``contained``: whether x lies in P̃ itself (False: the nearest
+    accessible candidate was taken). ``snapped``: whether the goal point was moved off the
+    barycenter (step 5 of the module docstring).
+    """
+
+    goal_enu_m: np.ndarray
+    goal_voxel: np.ndarray
+    partition_index: int
+    box_lo: np.ndarray
+    box_hi: np.ndarray
+    proximal_index: int
+    max_index: int
+    blend_point_m: np.ndarray
+    contained: bool
+    snapped: bool
+    partition: Partition = field(repr=False)
+
+
+# --------------------------------------------------------------------------------------------
+# Pure steps
+# --------------------------------------------------------------------------------------------
+
+
+def sufficiently_unexplored(part: Partition, params: ExplorationParams) -> np.ndarray:
+    """(M,) bool: n_unexplored / n ≥ 1 - μ1."""
+    return part.unexplored >= (1.0 - params.coverage_ratio) * part.total
+
+
+def proximal_index(
+    barycenters_m: np.ndarray,
+    mask: np.ndarray,
+    position_m: np.ndarray,
+    direction: np.ndarray,
+    heading_weight: float,
+) -> int:
+    """Index of P_prox among ``mask`` (see the module docstring); -1 if the mask is empty.
+
+    ``barycenters_m``: (M, 3) [m]. ``position_m``: (3,) the vehicle [m]. ``direction``: (3,)
+    the direction of motion (any length; zero for none).
+    """
+    idx = np.flatnonzero(mask)
+    if idx.size == 0:
+        return -1
+    d_vec = barycenters_m[idx] - np.asarray(position_m, dtype=float)
+    dist = np.linalg.norm(d_vec, axis=1)
+    u = np.asarray(direction, dtype=float)
+    speed = float(np.linalg.norm(u))
+    if speed > 0 and heading_weight > 0:
+        with np.errstate(invalid="ignore", divide="ignore"):
+            cos = np.where(dist > 0, (d_vec @ (u / speed)) / dist, 1.0)
+        rank = dist * (1.0 + heading_weight * (1.0 - cos))
+    else:
+        rank = dist
+    return int(idx[int(np.argmin(rank))])
+
+
+def max_unexplored_index(part: Partition, mask: np.ndarray, position_m: np.ndarray) -> int:
+    """Index of P_max among ``mask``: most unexplored voxels, ties to the nearest; -1 if empty."""
+    idx = np.flatnonzero(mask)
+    if idx.size == 0:
+        return -1
+    unexplored = part.unexplored[idx]
+    best = idx[unexplored == unexplored.max()]
+    dist = np.linalg.norm(part.barycenters_m[best] - np.asarray(position_m, dtype=float), axis=1)
+    return int(best[int(np.argmin(dist))])
+
+
+def blend_point(r_prox_m: np.ndarray, r_max_m: np.ndarray, proximity_weight: float) -> np.ndarray:
+    """Eq. (1): μ2 r̂_{P_prox} + (1 - μ2) r̂_{P_max}, (3,) [m]."""
+    return proximity_weight * np.asarray(r_prox_m) + (1.0 - proximity_weight) * np.asarray(r_max_m)
+
+
+def reachable_mask(traversable: np.ndarray, start_ijk: np.ndarray) -> np.ndarray:
+    """Voxels the planner can reach from the vehicle's voxel: its 26-connected component of
+    ``traversable`` (nx, ny, nz) bool, the start voxel itself counted traversable."""
+    trav = np.array(traversable, dtype=bool, copy=True)
+    s = tuple(int(v) for v in np.asarray(start_ijk).reshape(3))
+    trav[s] = True
+    labels, _ = ndimage.label(trav, structure=_FULL_26)
+    return labels == labels[s]
+
+
+def box_sums(mask: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """Number of True voxels of ``mask`` in each half-open box [lo, hi) (M, 3): (M,) int64."""
+    return _box_sum(_summed(np.asarray(mask, dtype=bool)), lo, hi)
+
+
+def choose_partition(
+    part: Partition,
+    accessible: np.ndarray,
+    params: ExplorationParams,
+    position_m: np.ndarray,
+    direction: np.ndarray,
+) -> tuple[int, int, int, np.ndarray, bool] | None:
+    """Steps 1-4: (goal partition, P_prox, P_max, x of eq. (1), x in the goal partition).
+
+    ``accessible``: (M,) bool. ``None`` when no accessible sufficiently unexplored partition
+    exists.
+    """
+    cand = sufficiently_unexplored(part, params) & np.asarray(accessible, dtype=bool)
+    if not cand.any():
+        return None
+    bary = part.barycenters_m
+    i_prox = proximal_index(bary, cand, position_m, direction, params.heading_weight)
+    i_max = max_unexplored_index(part, cand, position_m)
+    x = blend_point(bary[i_prox], bary[i_max], params.proximity_weight)
+    x_ijk = np.floor((x - part.origin_m) / part.voxel_size_m).astype(np.int64)
+    x_ijk = np.clip(x_ijk, part.lo.min(axis=0), part.hi.max(axis=0) - 1)
+    holder = part.find(x_ijk)
+    if holder >= 0 and cand[holder]:
+        return holder, i_prox, i_max, x, True
+    idx = np.flatnonzero(cand)
+    nearest = idx[int(np.argmin(np.linalg.norm(bary[idx] - x, axis=1)))]
+    return int(nearest), i_prox, i_max, x, False
+
+
+def goal_in_partition(
+    part: Partition,
+    index: int,
+    reachable: np.ndarray,
+    explored: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray, bool]:
+    """Step 5: (goal point (3,) [m], goal voxel (3,), snapped) for partition ``index``.
+
+    ``reachable``, ``explored``: (nx, ny, nz) bool grids. The partition must hold a reachable
+    voxel.
+    """
+    bary = part.barycenters_m[index]
+    lo, hi = part.lo[index], part.hi[index]
+    b_ijk = np.floor((bary - part.origin_m) / part.voxel_size_m).astype(np.int64)
+    b_ijk = np.clip(b_ijk, lo, hi - 1)
+    bt = tuple(int(v) for v in b_ijk)
+    if reachable[bt] and not explored[bt]:
+        return bary.copy(), b_ijk, False
+    sl = tuple(slice(int(a), int(b)) for a, b in zip(lo, hi, strict=True))
+    reach = reachable[sl]
+    options = reach & ~explored[sl]
+    if not options.any():
+        options = reach
+    cells = np.argwhere(options) + lo
+    if cells.size == 0:
+        raise ValueError(f"partition {index} holds no reachable voxel")
+    centres = part.origin_m + (cells + 0.5) * part.voxel_size_m
+    best = int(np.argmin(np.linalg.norm(centres - bary, axis=1)))
+    return centres[best], cells[best], True
+
+
+def is_covered(part: Partition, accessible: np.ndarray, params: ExplorationParams) -> bool:
+    """Algorithm 1, line 2 negated: no accessible partition has explored ratio < μ1."""
+    below = part.explored < params.coverage_ratio * part.total
+    return not bool(np.any(below & np.asarray(accessible, dtype=bool)))
+
+
+# --------------------------------------------------------------------------------------------
+# The stateful selector (Algorithm 1's loop)
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass
+class _Attempt:
+    choice: GoalChoice
+    key: tuple[int, ...]
+    explored_at_start: int
+
+
+class GoalSelector:
+    """Algorithm 1 over a growing map, with retirement of partitions that stop progressing.
+
+    Usage: call :meth:`select` for the first goal and again whenever :meth:`goal_detected` is
+    true (the voxel holding the goal has been mapped), or the planner reports the goal
+    unreachable; ``None`` means the map is covered.
+
+    ``params``: μ1-μ5 and the retirement rule. ``grid``: the map's grid.
+    """
+
+    def __init__(self, params: ExplorationParams, grid: VoxelGrid) -> None:
+        self.params = params
+        self.grid = grid
+        self.retired = np.zeros(grid.shape, dtype=bool)
+        """Voxels given up as unobservable (counted as explored by Algorithms 1 and 2)."""
+        self.stalls: dict[tuple[int, ...], int] = {}
+        """Stalled attempts per box (lo + hi as a tuple)."""
+        self.current: GoalChoice | None = None
+        self.goals_selected = 0
+        self.boxes_retired = 0
+        self._attempt: _Attempt | None = None
+
+    # ----------------------------------------------------------------------------------------
+
+    def counts_function(
+        self, voxel_map: VoxelMap
+    ) -> Callable[[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray, np.ndarray]]:
+        """The box-count function of Algorithm 2 with retired voxels counted as explored."""
+        box_counts = voxel_map.box_counts
+        if not self.retired.any():
+            return box_counts
+        extra = _summed(self.retired & ~np.asarray(voxel_map.explored))
+
+        def counts(lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+            total, explored, occupied = box_counts(lo, hi)
+            return total, explored + _box_sum(extra, lo, hi), occupied
+
+        return counts
+
+    def partition(self, voxel_map: VoxelMap) -> Partition:
+        """Algorithm 2 on ``voxel_map`` (retired voxels counted as explored)."""
+        return partition(
+            self.grid.shape,
+            self.counts_function(voxel_map),
+            self.params,
+            self.grid.voxel_size_m,
+            self.grid.origin,
+        )
+
+    def goal_detected(self, voxel_map: VoxelMap) -> bool:
+        """Whether the voxel holding the current goal has been mapped (or there is none)."""
+        if self.current is None:
+            return True
+        v = self.current.goal_voxel
+        return bool(voxel_map.state[v[0], v[1], v[2]] != 0)
+
+    def select(
+        self,
+        voxel_map: VoxelMap,
+        position_m: np.ndarray,
+        direction: np.ndarray,
+        traversable: np.ndarray,
+    ) -> GoalChoice | None:
+        """End the current attempt and choose the next goal; ``None`` when covered.
+
+        ``voxel_map``: a ``VoxelMap``. ``position_m``: (3,) the vehicle [m], ENU.
+        ``direction``: (3,) its direction of motion (velocity, or heading; zero for none).
+        ``traversable``: (nx, ny, nz) bool, the planner's traversable voxels
+        (``LpaStarPlanner.graph.traversable_grid()``, or
+        :func:`tacflight.planning.cost.traversable` of the map's distance field), so that
+        "accessible" means exactly "the planner can reach it".
+        """
+        explored = np.asarray(voxel_map.explored)
+        self._end_attempt(voxel_map)
+        start = self.grid.index_of(np.asarray(position_m, dtype=float).reshape(1, 3))[0]
+        start = np.clip(start, 0, np.asarray(self.grid.shape) - 1)
+        reachable = reachable_mask(traversable, start)
+        reach_table = _summed(reachable)
+        # Each pass either returns a goal or retires/strikes a box: bounded by the boxes.
+        for _ in range(10_000):
+            part = self.partition(voxel_map)
+            accessible = _box_sum(reach_table, part.lo, part.hi) > 0
+            if is_covered(part, accessible, self.params):
+                self.current = None
+                return None
+            chosen = choose_partition(part, accessible, self.params, position_m, direction)
+            if chosen is None:
+                self.current = None
+                return None
+            index, i_prox, i_max, x, contained = chosen
+            goal, goal_ijk, snapped = goal_in_partition(part, index, reachable, explored)
+            choice = GoalChoice(
+                goal_enu_m=goal,
+                goal_voxel=goal_ijk,
+                partition_index=index,
+                box_lo=part.lo[index].copy(),
+                box_hi=part.hi[index].copy(),
+                proximal_index=i_prox,
+                max_index=i_max,
+                blend_point_m=x,
+                contained=contained,
+                snapped=snapped,
+                partition=part,
+            )
+            self.goals_selected += 1
+            _, explored_now, _ = voxel_map.box_counts(choice.box_lo, choice.box_hi)
+            self._attempt = _Attempt(choice, _key(choice), int(explored_now))
+            self.current = choice
+            if not explored[tuple(goal_ijk)]:
+                return choice
+            # Nothing left to see by going there: a stalled attempt straight away.
+            self._end_attempt(voxel_map)
+        raise RuntimeError("goal selection did not settle")  # pragma: no cover
+
+    def _end_attempt(self, voxel_map: VoxelMap) -> None:
+        attempt = self._attempt
+        self._attempt = None
+        if attempt is None:
+            return
+        lo, hi = attempt.choice.box_lo, attempt.choice.box_hi
+        _, explored_now, _ = voxel_map.box_counts(lo, hi)
+        gained = int(explored_now) - attempt.explored_at_start
+        if gained >= self.params.min_progress_voxels:
+            self.stalls.pop(attempt.key, None)
+            return
+        stalls = self.stalls.get(attempt.key, 0) + 1
+        self.stalls[attempt.key] = stalls
+        if stalls >= self.params.max_stalled_attempts:
+            sl = tuple(slice(int(a), int(b)) for a, b in zip(lo, hi, strict=True))
+            explored = np.asarray(voxel_map.explored)
+            self.retired[sl] |= ~explored[sl]
+            self.boxes_retired += 1
+            self.stalls.pop(attempt.key, None)
+
+
+def _key(choice: GoalChoice) -> tuple[int, ...]:
+    return tuple(int(v) for v in (*choice.box_lo, *choice.box_hi))

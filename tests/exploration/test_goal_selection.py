@@ -1,0 +1,288 @@
+"""Algorithm 1 and eq. (1): goal selection on hand-built partitions and maps."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from tacflight.exploration import (
+    GoalSelector,
+    Partition,
+    choose_partition,
+    goal_in_partition,
+    is_covered,
+    proximal_index,
+    reachable_mask,
+    sufficiently_unexplored,
+)
+from tacflight.exploration.goal_selection import blend_point
+from tacflight.mapping import FREE, OCCUPIED, VoxelMap
+from tacflight.params import ExplorationParams, MapParams, PlanningParams
+from tacflight.planning import traversable
+
+VOXEL = 0.25
+
+
+def row_partition(explored: list[int], edge: int = 4) -> Partition:
+    """Boxes of edge³ voxels in a row along x, with the given explored counts."""
+    n = len(explored)
+    lo = np.array([[edge * i, 0, 0] for i in range(n)])
+    hi = lo + edge
+    total = np.full(n, edge**3)
+    return Partition(
+        lo=lo,
+        hi=hi,
+        total=total,
+        explored=np.asarray(explored),
+        occupied=np.zeros(n, dtype=np.int64),
+        depth=np.ones(n, dtype=np.int64),
+        origin_m=np.zeros(3),
+        voxel_size_m=VOXEL,
+    )
+
+
+# Row of 4 boxes (1 m each): box 0 explored (the vehicle is there), box 1 half explored
+# (P_prox when moving +x), box 2 nearly explored, box 3 unexplored (P_max).
+EXPLORED = [64, 32, 60, 0]
+POSITION = np.array([0.5, 0.5, 0.5])
+AHEAD = np.array([1.0, 0.0, 0.0])
+
+
+@pytest.mark.parametrize(("mu2", "expected", "contained"), [(0.0, 3, True), (1.0, 1, True)])
+def test_mu2_extremes_pick_max_and_proximal(mu2: float, expected: int, contained: bool) -> None:
+    part = row_partition(EXPLORED)
+    params = ExplorationParams(proximity_weight=mu2)
+    got = choose_partition(part, np.ones(4, dtype=bool), params, POSITION, AHEAD)
+    assert got is not None
+    index, i_prox, i_max, x, inside = got
+    assert (i_prox, i_max) == (1, 3)
+    assert index == expected and inside == contained
+    np.testing.assert_allclose(x, part.barycenters_m[expected])
+
+
+def test_mu2_between_takes_the_partition_holding_the_blend_point() -> None:
+    # x = 0.5 * 1.5 + 0.5 * 3.5 = 2.5 m lies in box 2, which is sufficiently unexplored
+    # (60 / 64 = 0.94 explored <= μ1 = 0.97).
+    part = row_partition(EXPLORED)
+    params = ExplorationParams(proximity_weight=0.5)
+    index, _, _, x, inside = choose_partition(part, np.ones(4, bool), params, POSITION, AHEAD)
+    assert x[0] == pytest.approx(2.5)
+    assert (index, inside) == (2, True)
+
+
+@pytest.mark.parametrize(("mu2", "expected"), [(0.6, 1), (0.4, 3)])
+def test_blend_point_in_an_explored_partition_falls_back_to_the_nearest_candidate(
+    mu2: float, expected: int
+) -> None:
+    # Box 2 fully explored: not a candidate. x = 2.3 m (μ2 = 0.6) is nearer box 1's barycenter
+    # (1.5) than box 3's (3.5); x = 2.7 m (μ2 = 0.4) the other way round.
+    part = row_partition([64, 32, 64, 0])
+    params = ExplorationParams(proximity_weight=mu2)
+    index, _, _, x, inside = choose_partition(part, np.ones(4, bool), params, POSITION, AHEAD)
+    assert not inside
+    assert index == expected
+    assert x[0] == pytest.approx(mu2 * 1.5 + (1 - mu2) * 3.5)
+
+
+def test_inaccessible_partitions_are_never_goals() -> None:
+    part = row_partition(EXPLORED)
+    accessible = np.array([True, True, True, False])
+    params = ExplorationParams(proximity_weight=0.0)
+    index, _, i_max, _, _ = choose_partition(part, accessible, params, POSITION, AHEAD)
+    # P_max among the accessible ones is box 1 (32 unexplored) over box 2 (4).
+    assert i_max == 1 and index == 1
+    assert choose_partition(part, np.zeros(4, bool), params, POSITION, AHEAD) is None
+
+
+def test_proximal_follows_the_direction_of_motion() -> None:
+    part = row_partition([32, 64, 32])  # vehicle in the middle box, candidates either side
+    position = part.barycenters_m[1]
+    mask = sufficiently_unexplored(part, ExplorationParams())
+    bary = part.barycenters_m
+    assert proximal_index(bary, mask, position, np.array([1.0, 0, 0]), 1.0) == 2
+    assert proximal_index(bary, mask, position, np.array([-1.0, 0, 0]), 1.0) == 0
+    # No direction, or no weight on it: the nearest (a tie here, so the lower index).
+    assert proximal_index(bary, mask, position, np.zeros(3), 1.0) == 0
+    assert proximal_index(bary, mask, position, np.array([1.0, 0, 0]), 0.0) == 0
+
+
+def test_proximal_ranks_distance_against_angle() -> None:
+    # A candidate 2 m straight ahead against one 1.2 m abeam: with w = 1 abeam counts double
+    # (2.4 m), so ahead wins; with w = 0.5 (1.8 m) abeam wins.
+    bary = np.array([[2.0, 0.0, 0.0], [0.0, 1.2, 0.0]])
+    mask = np.ones(2, dtype=bool)
+    assert proximal_index(bary, mask, np.zeros(3), np.array([1.0, 0, 0]), 1.0) == 0
+    assert proximal_index(bary, mask, np.zeros(3), np.array([1.0, 0, 0]), 0.5) == 1
+
+
+def test_blend_point_is_eq_1() -> None:
+    a, b = np.array([1.0, 2.0, 3.0]), np.array([5.0, -2.0, 0.0])
+    for mu2 in (0.0, 0.25, 1.0):
+        np.testing.assert_allclose(blend_point(a, b, mu2), mu2 * a + (1 - mu2) * b)
+
+
+def test_coverage_ignores_inaccessible_partitions() -> None:
+    part = row_partition([64, 63, 0])
+    params = ExplorationParams(coverage_ratio=0.97)
+    assert not is_covered(part, np.ones(3, bool), params)
+    assert is_covered(part, np.array([True, True, False]), params)
+
+
+# --------------------------------------------------------------------------------------------
+# On a real map
+# --------------------------------------------------------------------------------------------
+
+
+def octant_map() -> tuple[VoxelMap, np.ndarray]:
+    """A 4 m cube of 0.25 m voxels whose partition is its 8 octants (μ4, μ5 never met).
+
+    Octant (0,0,0) holds the vehicle and is explored; (1,0,0) has 112 unexplored voxels,
+    (0,1,0) 312, (1,1,1) 512 (all); the others are explored.
+    """
+    vm = VoxelMap(MapParams(voxel_size_m=VOXEL, bounds_min_m=(0, 0, 0), bounds_max_m=(4, 4, 4)))
+    explored = np.ones(vm.shape, dtype=bool)
+    explored[8:, 8:, 8:] = False
+    block = np.zeros((8, 8, 8), dtype=bool)
+    block.reshape(-1)[400:] = True  # 112 unexplored in (1, 0, 0)
+    explored[8:, :8, :8] &= ~block
+    block = np.zeros((8, 8, 8), dtype=bool)
+    block.reshape(-1)[200:] = True  # 312 unexplored in (0, 1, 0)
+    explored[:8, 8:, :8] &= ~block
+    vm.set_state(np.argwhere(explored), FREE)
+    return vm, explored
+
+
+OCTANT_PARAMS = {"split_min_explored_voxels": 10**6, "split_min_occupied_ratio": 0.99}
+
+
+@pytest.mark.parametrize(
+    ("mu2", "direction", "octant"),
+    [
+        (0.0, (1, 0, 0), (1, 1, 1)),  # P_max
+        (1.0, (1, 0, 0), (1, 0, 0)),  # P_prox ahead
+        (1.0, (-1, 0, 0), (0, 1, 0)),  # P_prox when flying away from (1, 0, 0)
+        (0.6, (1, 0, 0), (1, 0, 0)),  # x = (3, 1.8, 1.8) m
+        (0.3, (1, 0, 0), (1, 1, 1)),  # x = (3, 2.4, 2.4) m
+    ],
+)
+def test_selector_on_a_hand_built_map(mu2, direction, octant) -> None:
+    vm, _ = octant_map()
+    params = ExplorationParams(proximity_weight=mu2, **OCTANT_PARAMS)
+    selector = GoalSelector(params, vm.grid)
+    trav = np.ones(vm.shape, dtype=bool)
+    choice = selector.select(vm, np.array([1.0, 1.0, 1.0]), np.array(direction, float), trav)
+    assert choice is not None
+    assert len(choice.partition) == 8
+    np.testing.assert_array_equal(choice.box_lo, np.array(octant) * 8)
+    # Unexplored barycenter voxel: the goal is the barycenter itself.
+    if not choice.snapped:
+        np.testing.assert_allclose(choice.goal_enu_m, np.array(octant) * 2.0 + 1.0)
+    assert not vm.explored[tuple(choice.goal_voxel)]
+    assert np.all(choice.goal_voxel >= choice.box_lo) and np.all(choice.goal_voxel < choice.box_hi)
+
+
+def test_goal_snaps_to_a_reachable_unexplored_voxel() -> None:
+    vm, explored = octant_map()
+    part = GoalSelector(ExplorationParams(**OCTANT_PARAMS), vm.grid).partition(vm)
+    index = part.find(np.array([8, 0, 0]))  # octant (1, 0, 0): its barycenter voxel is explored
+    reach = np.ones(vm.shape, dtype=bool)
+    goal, ijk, snapped = goal_in_partition(part, index, reach, explored)
+    assert snapped and not explored[tuple(ijk)]
+    # No unexplored voxel nearer the barycenter (3, 1, 1) m than the chosen one.
+    cells = np.argwhere(~explored[8:, :8, :8]) + np.array([8, 0, 0])
+    dist = np.linalg.norm((cells + 0.5) * VOXEL - part.barycenters_m[index], axis=1)
+    assert np.linalg.norm(goal - part.barycenters_m[index]) == pytest.approx(dist.min())
+
+
+def test_covered_map_gives_no_goal() -> None:
+    vm, _ = octant_map()
+    vm.set_state(np.argwhere(np.ones(vm.shape, dtype=bool)), FREE)
+    selector = GoalSelector(ExplorationParams(), vm.grid)
+    assert selector.select(vm, np.ones(3), np.zeros(3), np.ones(vm.shape, bool)) is None
+
+
+def test_walled_off_volume_is_inaccessible_and_does_not_block_coverage() -> None:
+    # The vehicle's half is explored; a wall in O seals off the unexplored other half.
+    vm = VoxelMap(MapParams(voxel_size_m=VOXEL, bounds_min_m=(0, 0, 0), bounds_max_m=(4, 4, 4)))
+    ijk = np.argwhere(np.ones(vm.shape, dtype=bool))
+    vm.set_state(ijk[ijk[:, 0] < 7], FREE)
+    vm.set_state(ijk[ijk[:, 0] == 7], OCCUPIED)
+    planning = PlanningParams()
+    trav = traversable(vm.distance_grid(), planning, VOXEL)
+    reach = reachable_mask(trav, np.array([2, 2, 2]))
+    assert not reach[8:].any()
+    selector = GoalSelector(ExplorationParams(), vm.grid)
+    assert selector.select(vm, np.array([0.6, 0.6, 0.6]), np.zeros(3), trav) is None
+
+
+def test_unobservable_interior_is_retired_and_the_loop_terminates() -> None:
+    # Everything explored but a solid block whose surface is in O and whose inside was never
+    # seen: the partitions over it can never reach μ1. The selector retires them.
+    vm = VoxelMap(MapParams(voxel_size_m=VOXEL, bounds_min_m=(0, 0, 0), bounds_max_m=(4, 4, 4)))
+    state = np.full(vm.shape, FREE)
+    state[2:14, 2:14, 2:14] = OCCUPIED
+    state[3:13, 3:13, 3:13] = 0  # unexplored interior
+    for value in (FREE, OCCUPIED):
+        vm.set_state(np.argwhere(state == value), value)
+    params = ExplorationParams(split_min_explored_voxels=1, min_half_edge_m=1.0)
+    selector = GoalSelector(params, vm.grid)
+    trav = traversable(vm.distance_grid(), PlanningParams(), VOXEL)
+    position = np.array([0.5, 0.5, 0.5])
+    assert selector.partition(vm).explored_ratio.min() < 0.97
+    results = [selector.select(vm, position, np.zeros(3), trav) for _ in range(50)]
+    assert results[-1] is None
+    assert selector.boxes_retired > 0
+    assert selector.retired[3:13, 3:13, 3:13].any()
+    assert not selector.retired[~(state == 0)].any()
+
+
+def test_goal_that_never_gets_mapped_is_retired() -> None:
+    # Each call ends the previous attempt; with no new voxel explored, after
+    # max_stalled_attempts calls on the same partition its unexplored voxels are retired.
+    vm, _ = octant_map()
+    params = ExplorationParams(proximity_weight=0.0, max_stalled_attempts=2, **OCTANT_PARAMS)
+    selector = GoalSelector(params, vm.grid)
+    trav = np.ones(vm.shape, dtype=bool)
+    first = selector.select(vm, np.ones(3), np.zeros(3), trav)
+    second = selector.select(vm, np.ones(3), np.zeros(3), trav)
+    np.testing.assert_array_equal(first.box_lo, second.box_lo)
+    third = selector.select(vm, np.ones(3), np.zeros(3), trav)
+    assert selector.boxes_retired == 1
+    assert not np.array_equal(third.box_lo, first.box_lo)
+    # Progress resets the count: explore voxels of the goal's partition between calls.
+    lo, hi = third.box_lo, third.box_hi
+    vm.set_state(np.array([lo, hi - 1]), FREE)
+    fourth = selector.select(vm, np.ones(3), np.zeros(3), trav)
+    assert selector.boxes_retired == 1
+    assert fourth is not None
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "field"),
+    [
+        ({"coverage_ratio": 1.0}, "exploration.coverage_ratio"),
+        ({"proximity_weight": 1.5}, "exploration.proximity_weight"),
+        ({"min_half_edge_m": 0.0}, "exploration.min_half_edge_m"),
+        ({"split_min_explored_voxels": -1}, "exploration.split_min_explored_voxels"),
+        ({"split_min_occupied_ratio": 0.0}, "exploration.split_min_occupied_ratio"),
+        ({"heading_weight": -1.0}, "exploration.heading_weight"),
+        ({"min_progress_voxels": 0}, "exploration.min_progress_voxels"),
+        ({"max_stalled_attempts": 0}, "exploration.max_stalled_attempts"),
+    ],
+)
+def test_bad_exploration_params_name_the_field(kwargs: dict, field: str) -> None:
+    with pytest.raises(ValueError, match=field):
+        ExplorationParams(**kwargs)
+
+
+def test_exploration_table_loads_from_toml(tmp_path) -> None:
+    from tacflight.params import load_config
+
+    path = tmp_path / "c.toml"
+    path.write_text("[exploration]\nproximity_weight = 1\n[planning]\nshelter_cost_min = 0.5\n")
+    config = load_config(path)
+    assert config.exploration.proximity_weight == 1.0
+    assert config.planning.shelter_cost_min == 0.5
+    path.write_text("[exploration]\ncoverage_ratio = 2.0\n")
+    with pytest.raises(ValueError, match="exploration.coverage_ratio"):
+        load_config(path)
