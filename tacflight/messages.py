@@ -100,3 +100,35 @@ class DepthFrame:
     depth_m: np.ndarray
     camera: CameraParams
     stamp_s: float = 0.0
+
+
+@dataclass(frozen=True)
+class Setpoint:
+    """One sample of the reference trajectory, for the flight controller (paper III, (7)-(15)).
+
+    Produced by the MPC (:mod:`tacflight.trajectory`) at the control rate. World frame ENU, z
+    up; body frame x forward, y left, z up.
+
+    ``time_s``: the time the sample is for [s], on the caller's clock (the one passed to the
+    planner). ``position_enu_m``, ``vel_enu_m_s``, ``acc_enu_m_s2``: shape (3,), r, ṙ, r̈ [m,
+    m/s, m/s²]. ``yaw_rad``: ψ [rad], 0 along +x, counter-clockwise positive (not wrapped: it is
+    continuous along a trajectory). ``yaw_rate_rad_s``: ψ̇ [rad/s]. ``thrust_n``: the total
+    thrust u₁ [N]. ``quat_wxyz``: shape (4,), the attitude (body to world) that produces the
+    acceleration with that yaw. ``roll_rad``, ``pitch_rad``: its 3-2-1 roll φ and pitch θ [rad].
+    ``body_rates_rad_s``: shape (3,), ω in the body frame [rad/s]. ``rotor_thrusts_n``: shape
+    (4,), T₁..T₄ of (7) [N], PX4's quad-X numbering (front-right, rear-left, front-left,
+    rear-right).
+    """
+
+    time_s: float
+    position_enu_m: np.ndarray
+    vel_enu_m_s: np.ndarray
+    acc_enu_m_s2: np.ndarray
+    yaw_rad: float
+    yaw_rate_rad_s: float
+    thrust_n: float
+    quat_wxyz: np.ndarray
+    roll_rad: float
+    pitch_rad: float
+    body_rates_rad_s: np.ndarray
+    rotor_thrusts_n: np.ndarray

@@ -334,6 +334,401 @@ def _check_int(name: str, value: int, lo: int) -> None:
 
 
 # --------------------------------------------------------------------------------------------
+# Trajectory planning: MPC on the output-feedback-linearized quadrotor (paper III, eqs. 6-26)
+# and the vehicle it plans for. Owned by the trajectory issue (tacflight/trajectory/).
+# --------------------------------------------------------------------------------------------
+
+
+def _eye_tuple(n: int, scale: float) -> tuple[float, ...]:
+    """``scale`` times the n×n identity, row-major, as a tuple (a matrix parameter's default)."""
+    return tuple(scale if r == c else 0.0 for r in range(n) for c in range(n))
+
+
+def _check_matrix(name: str, value: tuple[float, ...], rows: int, cols: int) -> None:
+    """Raise ``ValueError`` naming ``name`` unless ``value`` is rows·cols finite numbers
+    (a row-major rows×cols matrix)."""
+    if len(value) != rows * cols or not all(math.isfinite(v) for v in value):
+        _fail(name, f"must be {rows * cols} finite numbers (a {rows}x{cols} matrix, row-major), "
+                    f"got {value!r}")
+
+
+@dataclass(frozen=True)
+class TrajectoryParams:
+    """The MPC trajectory planner of paper III (eqs. 6-26), solved as one QP with OSQP.
+
+    Horizon: ``path_stride`` (ν_s) strides of ``steps_per_stride`` (n_t) steps of ``dt_s`` (ΔT),
+    ``horizon_steps`` = n_t ν_s in all; the MPC is re-solved every ``replan_steps`` steps.
+
+    Linear model (9)-(12): ``a_r0``..``a_r3`` are the 3×3 blocks A_r,0..A_r,3 of (10), ``b_r``
+    the 3×4 block B_r of (12), ``a_psi0``, ``a_psi1`` the scalars of (11) and ``b_psi`` the
+    1×4 B_ψ; matrices are row-major tuples. At load the blocks Ã_r, Ã_ψ must be Hurwitz, the
+    pairs (Ã_r, B̃_r), (Ã_ψ, B̃_ψ) controllable, and the stacked 4×4 [B_r; B_ψ] invertible (so
+    that every snap and yaw acceleration is reached by exactly one λ). Defaults: four poles at
+    ``-1`` rad/s on every axis (A_r,i = -binom(4, i) I) and two for yaw, B_r = [I 0], B_ψ = e4.
+
+    Cost (19)-(21): ``weight_r`` R̃_r (3×3 symmetric), ``weight_r_lambda`` R̃_r,λ (3×4),
+    ``weight_lambda`` R_λ (4×4 symmetric positive definite), with R̃_r - 2 R̃_r,λ R_λ⁻¹ R̃_r,λᵀ
+    positive definite (the paper prints R̃_r,λᵀ R_λ⁻¹ R̃_r,λ, whose dimensions do not agree;
+    the 3×3 reading is used); ``weight_final_r`` R_r,f (3×3 symmetric, >= 0), ``weight_yaw``
+    q_ψ > 0, ``linear_r`` q̃_r and ``linear_lambda`` q̃_λ. Weights are dimensionless
+    multipliers of squared SI quantities (m², (m/s⁴)², rad²).
+
+    Additions to the paper, each documented at its field: waypoints evenly spaced along the
+    planner's path with a speed profile that slows at corners; speed, acceleration, jerk, yaw
+    rate and yaw acceleration bounds; an optional linear tilt/thrust envelope; the collision
+    radius and corridor size of the half-space construction (17); the standoff of r_O in
+    (22); a cap on the barrier weight g_barrier⁻¹ (23) and the tolerance below which changed
+    weights are not handed to OSQP. The defaults are the tactical preset
+    (``config/trajectory/tactical.toml``).
+    """
+
+    dt_s: float = 0.1
+    """ΔT: the MPC's time step [s], (13). > 0. Default 0.1."""
+    steps_per_stride: int = 10
+    """n_t: steps per path stride, the time n_t ΔT allotted to fly from one waypoint to the next
+    (paper III-A). Integer >= 1. Default 10 (1 s a waypoint)."""
+    path_stride: int = 3
+    """ν_s: number of waypoints the horizon spans; the boundary conditions of III-E hold at the
+    ν_s-th waypoint ahead. Integer >= 1. Default 3."""
+    replan_steps: int = 1
+    """The MPC is re-solved every ``replan_steps`` steps (replanning period replan_steps·ΔT),
+    each time from the state reached and with weights re-evaluated (paper III-F). Integer in
+    [1, n_t ν_s]. Default 1 (every ΔT, as the paper)."""
+    waypoint_spacing_m: float = 1.0
+    """Arc length [m] between the MPC's waypoints r̂_k on straight runs of the planner's path:
+    the vehicle is due at one waypoint every n_t ΔT, so the nominal speed is
+    waypoint_spacing_m / (n_t ΔT) (1 m/s by default); at corners the waypoints close up
+    (:class:`tacflight.trajectory.reference.PathClock`). Addition: the paper takes the
+    planner's waypoints as they are; voxel-path waypoints are unevenly spaced, which would make
+    the speed uneven. > 0. Default 1.0."""
+    corner_speed_fraction_min: float = 0.25
+    """Addition: the path's speed profile slows to (1 + cos θ)/2 of the nominal speed at a
+    vertex turning by θ, but not below this fraction (reached at a U-turn, and at both ends of
+    the path). 1 keeps the nominal speed everywhere. In (0, 1]. Default 0.25."""
+    path_accel_m_s2: float = 0.75
+    """Addition: the ramps of the path's speed profile between corners [m/s²]. > 0 and
+    <= ``max_accel_m_s2``. Default 0.75."""
+
+    a_r0: tuple[float, ...] = _eye_tuple(3, -1.0)
+    """A_r,0 of (10), 3×3 row-major [1/s⁴]. Default -I (poles at -1 rad/s)."""
+    a_r1: tuple[float, ...] = _eye_tuple(3, -4.0)
+    """A_r,1 of (10), 3×3 row-major [1/s³]. Default -4 I."""
+    a_r2: tuple[float, ...] = _eye_tuple(3, -6.0)
+    """A_r,2 of (10), 3×3 row-major [1/s²]. Default -6 I."""
+    a_r3: tuple[float, ...] = _eye_tuple(3, -4.0)
+    """A_r,3 of (10), 3×3 row-major [1/s]. Default -4 I."""
+    b_r: tuple[float, ...] = (1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0)
+    """B_r of (12), 3×4 row-major. Default [I₃ 0]: λ₁..λ₃ drive the snap."""
+    a_psi0: float = -1.0
+    """A_ψ,0 of (11) [1/s²]. Default -1 (with A_ψ,1 = -2: a double pole at -1 rad/s)."""
+    a_psi1: float = -2.0
+    """A_ψ,1 of (11) [1/s]. Default -2."""
+    b_psi: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 1.0)
+    """B_ψ of (12), 1×4. Default e₄: λ₄ drives the yaw acceleration."""
+
+    discount: float = 0.8
+    """ν_dis of (19): stride l of the horizon is weighted ν_dis^l. In (0, 1). Default 0.8."""
+    weight_r: tuple[float, ...] = _eye_tuple(3, 5.0)
+    """R̃_r of (20), 3×3 symmetric row-major, weight of r̃ (22) [1/m²]. Default 5 I."""
+    weight_r_lambda: tuple[float, ...] = (0.0,) * 12
+    """R̃_r,λ of (20), 3×4 row-major, cross weight of r̃ and λ. Default 0."""
+    weight_lambda: tuple[float, ...] = _eye_tuple(4, 0.02)
+    """R_λ of (20), 4×4 symmetric positive definite row-major, weight of the virtual input λ.
+    Default 0.02 I."""
+    weight_final_r: tuple[float, ...] = _eye_tuple(3, 50.0)
+    """R_r,f of the Mayer term (21), 3×3 symmetric >= 0 row-major, weight of the distance to a
+    stride's end waypoint [1/m²]. It keeps the plan on the path's schedule at every stride end;
+    much weaker values let it fall behind at corners and doors, where the collision
+    constraints then bind hard and OSQP needs hundreds of iterations. Default 50 I."""
+    weight_yaw: float = 1.0
+    """q_ψ of (20)-(21), weight of (ψ - ψ_f)² [1/rad²]. > 0. Default 1."""
+    linear_r: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    """q̃_r of (20), linear weight of r̃. Default 0."""
+    linear_lambda: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0)
+    """q̃_λ of (20), linear weight of λ. Default 0."""
+
+    coast_blend: float = 0.3
+    """μ13 of (22): 1 tracks the waypoints only (reckless); smaller values pull the trajectory
+    toward the nearest obstacle point r_O (tactical). In (0, 1]. Default 0.3 (tactical)."""
+    coast_standoff_m: float = 0.5
+    """Addition to (22): r_O is moved this far [m] from the nearest obstacle point toward the
+    stride's waypoint (never past it), so the vehicle is drawn to coast the obstacle at a
+    standoff rather than into it (0: the paper's r_O). >= 0. Default 0.5."""
+    coast_saturation_1_m: float = 0.5
+    """μ14 of (22) [1/m]: the pull of r_O fades as 1/(μ14 d) once the waypoint is farther
+    than d = 1/μ14 from it (f_sat). > 0. Default 0.5 (full pull within 2 m)."""
+    shelter_distance_m: float = 0.6
+    """μ15 of (25) [m]: a boundary waypoint closer than this to O is sheltered and the final
+    acceleration is 0 (keep speed). > 0. Default 0.6."""
+    open_distance_m: float = 1.5
+    """μ16 of (25) [m]: beyond it the final acceleration is μ17; between μ15 and μ16 it grows
+    linearly. > μ15. Default 1.5."""
+    open_final_accel_m_s2: float = 1.0
+    """μ17 of (25) [m/s²]: the final acceleration in the open. > 0 and <= ``max_accel_m_s2``.
+    Default 1.0."""
+    final_accel_direction_blend: float = 0.5
+    """μ18 of (26): 1 points the final acceleration along the segment arriving at the boundary
+    waypoint, 0 along the one leaving it. In [0, 1]. Default 0.5."""
+    max_yaw_offset_rad: float = 1.5707963267948966
+    """ψ_max of (18) [rad]: the yaw stays within ψ_max of ψ_f (the heading to the horizon's end
+    waypoint); widened, when the current yaw is farther off, to that offset plus 0.2 rad so the
+    problem stays feasible. In (0, π]. Default π/2."""
+
+    barrier_weight_max: float = 100.0
+    """Cap on g_barrier⁻¹ of (23) (addition: the barrier is normalized to 1 at hover, and where
+    the previous solution breaches a limit it has no finite inverse). >= 1. Default 100."""
+    max_speed_m_s: float = 2.0
+    """Addition: box bound on each velocity component [m/s] (the paper sets none). > 0.
+    Default 2.0."""
+    max_accel_m_s2: float = 3.0
+    """Addition: box bound on each acceleration component [m/s²]. > 0. Default 3.0."""
+    max_jerk_m_s3: float = 15.0
+    """Addition: box bound on each jerk component [m/s³], which bounds the body rates. > 0.
+    Default 15."""
+    max_yaw_rate_rad_s: float = 1.5
+    """Addition: box bound on the yaw rate [rad/s]. > 0. Default 1.5."""
+    max_yaw_accel_rad_s2: float = 2.0
+    """Addition: bound on the yaw acceleration [rad/s²]. A quadrotor yaws by differential rotor
+    drag, which is weak: with the default vehicle 2 rad/s² takes about 1 N of differential
+    thrust a rotor. > 0. Default 2.0."""
+    envelope_constraints: bool = True
+    """Addition: impose the tilt and total-thrust limits also as linear constraints on the
+    acceleration (a polyhedral cone inside |r̈_h| <= tan(min(φ_max, θ_max)) (g + r̈_z) and bounds
+    on r̈_z), so they hold by construction; the barrier (23) then shapes the cost within them.
+    Default true."""
+    thrust_margin_fraction: float = 0.1
+    """With the envelope on, the total thrust is kept this fraction of the per-propeller range
+    (T_max - T_min) inside 4 T_min .. 4 T_max, leaving room for the differential thrust of the
+    moments. In [0, 0.4]. Default 0.1."""
+
+    corridor_directions: int = 26
+    """n_coll of (17): the half-spaces of a path segment's corridor have fixed outward normals,
+    the ``corridor_directions`` unit vectors of {-1, 0, 1}³: 6 (faces), 14 (faces and corners),
+    18 (faces and edges) or 26 (all). Fixed normals keep the QP's constraint matrix constant
+    (only its bounds change), see :mod:`tacflight.trajectory.corridor`. Default 26."""
+    collision_radius_m: float = 0.35
+    """Distance [m] the trajectory keeps from every obstacle point (the centre of a voxel in
+    O): the vehicle's radius plus half a voxel (0.25 + 0.1, the planner's clearance). > 0.
+    Default 0.35."""
+    corridor_half_width_m: float = 1.0
+    """The corridor of a path segment lies within the segment's axis-aligned bounding box grown
+    by this much [m]; obstacle points are gathered in it grown by ``collision_radius_m``
+    (paper: "built from the map around the planned segment"). > ``collision_radius_m``.
+    Default 1.0."""
+
+    osqp_eps_abs: float = 1e-4
+    """OSQP's absolute tolerance. > 0. Default 1e-4."""
+    osqp_eps_rel: float = 1e-4
+    """OSQP's relative tolerance. > 0. Default 1e-4."""
+    osqp_max_iter: int = 4000
+    """OSQP's iteration limit; reaching it raises ``MpcInfeasible``. Integer >= 1. Default 4000."""
+    weight_update_tolerance: float = 0.1
+    """The time-varying weights of (20)-(23) (g_barrier⁻¹ and the blend of (22)) are evaluated
+    every solve, but handed to OSQP (which then refactors its KKT matrix) only when one of them
+    has moved by more than this fraction since it was last handed over; otherwise the previous
+    values are kept and only the vectors change. Targets are always exact. 0 hands them over
+    every solve (the paper's letter). >= 0. Default 0.1."""
+
+    def __post_init__(self) -> None:
+        p = "trajectory"
+        check_positive(f"{p}.dt_s", self.dt_s)
+        _check_int(f"{p}.steps_per_stride", self.steps_per_stride, 1)
+        _check_int(f"{p}.path_stride", self.path_stride, 1)
+        _check_int(f"{p}.replan_steps", self.replan_steps, 1)
+        if self.replan_steps > self.horizon_steps:
+            _fail(f"{p}.replan_steps", f"must be <= the horizon n_t ν_s = {self.horizon_steps}, "
+                                       f"got {self.replan_steps}")
+        check_positive(f"{p}.waypoint_spacing_m", self.waypoint_spacing_m)
+        check_range(f"{p}.corner_speed_fraction_min", self.corner_speed_fraction_min, 0.0, 1.0,
+                    lo_open=True)
+        check_range(f"{p}.path_accel_m_s2", self.path_accel_m_s2, 0.0, self.max_accel_m_s2,
+                    lo_open=True)
+        for name in ("a_r0", "a_r1", "a_r2", "a_r3", "weight_r", "weight_final_r"):
+            _check_matrix(f"{p}.{name}", getattr(self, name), 3, 3)
+        _check_matrix(f"{p}.b_r", self.b_r, 3, 4)
+        _check_matrix(f"{p}.weight_r_lambda", self.weight_r_lambda, 3, 4)
+        _check_matrix(f"{p}.weight_lambda", self.weight_lambda, 4, 4)
+        _check_matrix(f"{p}.b_psi", self.b_psi, 1, 4)
+        _check_matrix(f"{p}.linear_r", self.linear_r, 1, 3)
+        _check_matrix(f"{p}.linear_lambda", self.linear_lambda, 1, 4)
+        for name in ("a_psi0", "a_psi1"):
+            if not math.isfinite(getattr(self, name)):
+                _fail(f"{p}.{name}", f"must be finite, got {getattr(self, name)!r}")
+        _check_output_model(self)
+        check_range(f"{p}.discount", self.discount, 0.0, 1.0, lo_open=True, hi_open=True)
+        _check_weights(self)
+        check_positive(f"{p}.weight_yaw", self.weight_yaw)
+        check_range(f"{p}.coast_blend", self.coast_blend, 0.0, 1.0, lo_open=True)
+        check_positive(f"{p}.coast_saturation_1_m", self.coast_saturation_1_m)
+        check_nonnegative(f"{p}.coast_standoff_m", self.coast_standoff_m)
+        check_positive(f"{p}.shelter_distance_m", self.shelter_distance_m)
+        check_positive(f"{p}.open_distance_m", self.open_distance_m)
+        if not self.open_distance_m > self.shelter_distance_m:
+            _fail(f"{p}.open_distance_m", f"must be > {p}.shelter_distance_m "
+                                          f"({self.shelter_distance_m!r}), got "
+                                          f"{self.open_distance_m!r}")
+        check_positive(f"{p}.max_accel_m_s2", self.max_accel_m_s2)
+        check_range(f"{p}.open_final_accel_m_s2", self.open_final_accel_m_s2, 0.0,
+                    self.max_accel_m_s2, lo_open=True)
+        check_range(f"{p}.final_accel_direction_blend", self.final_accel_direction_blend,
+                    0.0, 1.0)
+        check_range(f"{p}.max_yaw_offset_rad", self.max_yaw_offset_rad, 0.0, math.pi,
+                    lo_open=True)
+        check_range(f"{p}.barrier_weight_max", self.barrier_weight_max, 1.0, 1e8)
+        check_positive(f"{p}.max_speed_m_s", self.max_speed_m_s)
+        check_positive(f"{p}.max_jerk_m_s3", self.max_jerk_m_s3)
+        check_positive(f"{p}.max_yaw_rate_rad_s", self.max_yaw_rate_rad_s)
+        check_positive(f"{p}.max_yaw_accel_rad_s2", self.max_yaw_accel_rad_s2)
+        if not isinstance(self.envelope_constraints, bool):
+            _fail(f"{p}.envelope_constraints",
+                  f"must be true or false, got {self.envelope_constraints!r}")
+        check_range(f"{p}.thrust_margin_fraction", self.thrust_margin_fraction, 0.0, 0.4)
+        if self.corridor_directions not in (6, 14, 18, 26):
+            _fail(f"{p}.corridor_directions", f"must be 6, 14, 18 or 26, got "
+                                              f"{self.corridor_directions!r}")
+        check_positive(f"{p}.collision_radius_m", self.collision_radius_m)
+        check_positive(f"{p}.corridor_half_width_m", self.corridor_half_width_m)
+        if not self.corridor_half_width_m > self.collision_radius_m:
+            _fail(f"{p}.corridor_half_width_m", f"must be > {p}.collision_radius_m "
+                                                f"({self.collision_radius_m!r}), got "
+                                                f"{self.corridor_half_width_m!r}")
+        check_positive(f"{p}.osqp_eps_abs", self.osqp_eps_abs)
+        check_positive(f"{p}.osqp_eps_rel", self.osqp_eps_rel)
+        _check_int(f"{p}.osqp_max_iter", self.osqp_max_iter, 1)
+        check_nonnegative(f"{p}.weight_update_tolerance", self.weight_update_tolerance)
+
+    @property
+    def horizon_steps(self) -> int:
+        """n_t ν_s: the number of MPC steps in the horizon."""
+        return self.steps_per_stride * self.path_stride
+
+    @property
+    def replan_period_s(self) -> float:
+        """The MPC's replanning period [s]: ``replan_steps`` · ΔT."""
+        return self.replan_steps * self.dt_s
+
+
+def _check_output_model(p: TrajectoryParams) -> None:
+    """Check the linear model (9)-(12) of ``p``: Ã_r and Ã_ψ Hurwitz, (Ã_r, B̃_r) and
+    (Ã_ψ, B̃_ψ) controllable, [B_r; B_ψ] invertible. ``ValueError`` names the field."""
+    import numpy as np  # local: the rest of this module needs only the standard library
+
+    blocks = [np.asarray(getattr(p, f"a_r{i}"), dtype=float).reshape(3, 3) for i in range(4)]
+    a_r = np.zeros((12, 12))
+    a_r[0:9, 3:12] = np.eye(9)
+    a_r[9:12, :] = np.hstack(blocks)
+    b_r = np.zeros((12, 4))
+    b_r[9:12, :] = np.asarray(p.b_r, dtype=float).reshape(3, 4)
+    a_psi = np.array([[0.0, 1.0], [p.a_psi0, p.a_psi1]])
+    b_psi = np.zeros((2, 4))
+    b_psi[1, :] = np.asarray(p.b_psi, dtype=float)
+    for name, a in (("a_r0..a_r3", a_r), ("a_psi0, a_psi1", a_psi)):
+        worst = float(np.max(np.linalg.eigvals(a).real))
+        if not worst < 0.0:
+            _fail(f"trajectory.{name}", f"must make the block of (10)/(11) Hurwitz, but an "
+                                        f"eigenvalue has real part {worst:.6g} >= 0")
+    for name, a, b in (("b_r", a_r, b_r), ("b_psi", a_psi, b_psi)):
+        n = a.shape[0]
+        ctrb = np.hstack([np.linalg.matrix_power(a, k) @ b for k in range(n)])
+        rank = int(np.linalg.matrix_rank(ctrb))
+        if rank < n:
+            _fail(f"trajectory.{name}", f"must make the pair of (10)-(12) controllable, but the "
+                                        f"controllability matrix has rank {rank} < {n}")
+    stacked = np.vstack([b_r[9:12, :], b_psi[1:2, :]])
+    if np.linalg.cond(stacked) > 1e8:
+        _fail("trajectory.b_r", "stacked with trajectory.b_psi must form an invertible 4x4 "
+                                "matrix [B_r; B_psi]")
+
+
+def _check_weights(p: TrajectoryParams) -> None:
+    """Check the weights of (20)-(21) as the paper asks. ``ValueError`` names the field."""
+    import numpy as np  # local: the rest of this module needs only the standard library
+
+    r_r = np.asarray(p.weight_r, dtype=float).reshape(3, 3)
+    r_rl = np.asarray(p.weight_r_lambda, dtype=float).reshape(3, 4)
+    r_l = np.asarray(p.weight_lambda, dtype=float).reshape(4, 4)
+    r_f = np.asarray(p.weight_final_r, dtype=float).reshape(3, 3)
+    for name, mat in (("weight_r", r_r), ("weight_lambda", r_l), ("weight_final_r", r_f)):
+        if not np.allclose(mat, mat.T, rtol=0.0, atol=1e-12):
+            _fail(f"trajectory.{name}", "must be symmetric")
+    if not float(np.min(np.linalg.eigvalsh(r_l))) > 0.0:
+        _fail("trajectory.weight_lambda", "must be positive definite")
+    if float(np.min(np.linalg.eigvalsh(r_f))) < -1e-12:
+        _fail("trajectory.weight_final_r", "must be nonnegative definite")
+    schur = r_r - 2.0 * r_rl @ np.linalg.solve(r_l, r_rl.T)
+    if not float(np.min(np.linalg.eigvalsh(0.5 * (schur + schur.T)))) > 0.0:
+        _fail("trajectory.weight_r", "must make weight_r - 2 weight_r_lambda weight_lambda^-1 "
+                                     "weight_r_lambda^T positive definite (paper III-D)")
+
+
+@dataclass(frozen=True)
+class VehicleParams:
+    """The quadrotor of (7)-(8): rigid body, X mixer, propeller limits (paper III-A/B, (23)).
+
+    Defaults: a Holybro X500 V2 class quadrotor (500 mm wheelbase, 10" propellers) at 1.5 kg
+    all-up. The rotor constants are those of PX4's Gazebo ``x500`` model (motor constant
+    8.54858e-6 N/(rad/s)², moment constant 0.016 m, 1000 rad/s maximum, so 8.55 N a rotor);
+    its inertia is PX4's x500 value (0.0217, 0.0217, 0.040 kg m² at 2.0 kg) scaled to 1.5 kg.
+
+    Body frame x forward, y left, z up; rotors at ±45°, ±135° from x at ``arm_length_m``,
+    numbered as PX4's quad X: 1 front-right (CCW seen from above), 2 rear-left (CCW),
+    3 front-left (CW), 4 rear-right (CW).
+    """
+
+    mass_kg: float = 1.5
+    """m [kg]. > 0. Default 1.5."""
+    inertia_xx_kg_m2: float = 0.01625
+    """Principal moment of inertia about body x [kg m²]. > 0. Default 0.01625."""
+    inertia_yy_kg_m2: float = 0.01625
+    """Principal moment of inertia about body y [kg m²]. > 0. Default 0.01625."""
+    inertia_zz_kg_m2: float = 0.030
+    """Principal moment of inertia about body z [kg m²]. > 0. Default 0.030."""
+    arm_length_m: float = 0.25
+    """Distance from the centre of mass to each rotor axis [m]. > 0. Default 0.25."""
+    rotor_thrust_coeff_n_s2: float = 8.54858e-6
+    """k_f: a rotor's thrust is k_f ω² [N/(rad/s)²]. > 0. Default 8.54858e-6 (PX4 x500)."""
+    rotor_torque_coeff_n_m_s2: float = 1.367773e-7
+    """k_m: a rotor's drag torque is k_m ω² [N m/(rad/s)²]; the yaw moment per newton of thrust
+    is k_m / k_f [m]. > 0. Default 1.367773e-7 (0.016 m × k_f)."""
+    thrust_min_n: float = 0.4
+    """T_min of (23): the least thrust of a spinning propeller [N] (idle). > 0. Default 0.4."""
+    thrust_max_n: float = 8.55
+    """T_max of (23): a propeller's maximum thrust [N]. > T_min. Default 8.55 (k_f · 1000²)."""
+    max_roll_rad: float = 0.6
+    """φ_max of (23) [rad]. In (0, π/2). Default 0.6 (34°)."""
+    max_pitch_rad: float = 0.6
+    """θ_max of (23) [rad]. In (0, π/2). Default 0.6 (34°)."""
+
+    def __post_init__(self) -> None:
+        p = "vehicle"
+        for name in ("mass_kg", "inertia_xx_kg_m2", "inertia_yy_kg_m2", "inertia_zz_kg_m2",
+                     "arm_length_m", "rotor_thrust_coeff_n_s2", "rotor_torque_coeff_n_m_s2",
+                     "thrust_min_n", "thrust_max_n"):
+            check_positive(f"{p}.{name}", getattr(self, name))
+        if not self.thrust_max_n > self.thrust_min_n:
+            _fail(f"{p}.thrust_max_n", f"must be > {p}.thrust_min_n ({self.thrust_min_n!r}), "
+                                       f"got {self.thrust_max_n!r}")
+        hover = self.mass_kg * 9.80665 / 4.0
+        if not self.thrust_min_n < hover < self.thrust_max_n:
+            _fail(f"{p}.thrust_max_n", f"and {p}.thrust_min_n must bracket the hover thrust "
+                                       f"m g / 4 = {hover:.4g} N, got {self.thrust_min_n!r} .. "
+                                       f"{self.thrust_max_n!r}")
+        for name in ("max_roll_rad", "max_pitch_rad"):
+            check_range(f"{p}.{name}", getattr(self, name), 0.0, math.pi / 2,
+                        lo_open=True, hi_open=True)
+
+    @property
+    def hover_thrust_n(self) -> float:
+        """Each propeller's thrust in hover, m g / 4 [N] (g = 9.80665 m/s²)."""
+        return self.mass_kg * 9.80665 / 4.0
+
+    @property
+    def yaw_moment_per_thrust_m(self) -> float:
+        """k_m / k_f [m]: the yaw moment of one newton of rotor thrust."""
+        return self.rotor_torque_coeff_n_m_s2 / self.rotor_thrust_coeff_n_s2
+
+
+# --------------------------------------------------------------------------------------------
 # The whole configuration and its loader
 # --------------------------------------------------------------------------------------------
 
@@ -346,6 +741,8 @@ class Config:
     camera: CameraParams = field(default_factory=CameraParams)
     exploration: ExplorationParams = field(default_factory=ExplorationParams)
     planning: PlanningParams = field(default_factory=PlanningParams)
+    trajectory: TrajectoryParams = field(default_factory=TrajectoryParams)
+    vehicle: VehicleParams = field(default_factory=VehicleParams)
 
 
 def _convert(name: str, value: Any, hint: Any) -> Any:

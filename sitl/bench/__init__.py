@@ -16,6 +16,7 @@ from typing import Any
 
 BENCHES = {
     "mapping": "sitl.bench.mapping",
+    "mpc": "sitl.bench.mpc",
     "planning": "sitl.bench.planning",
 }
 """Benchmark name -> module."""

@@ -1,0 +1,337 @@
+"""The MPC QP (13), (17)-(26): behaviour, constraints, boundary conditions and failures."""
+
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+
+from tacflight.mapping import OCCUPIED, VoxelMap
+from tacflight.params import MapParams, TrajectoryParams, VehicleParams, load_config
+from tacflight.trajectory import (
+    MpcInfeasible,
+    PathFollower,
+    PointObstacles,
+    TacticalMpc,
+    WaypointPath,
+    barrier,
+    chi_from_kinematics,
+    final_accel_magnitude,
+)
+from tacflight.trajectory.model import ACC, JERK, POS, VEL, YAW, YAW_RATE
+
+VEHICLE = VehicleParams()
+TACTICAL = load_config("trajectory/tactical").trajectory
+RECKLESS = load_config("trajectory/reckless").trajectory
+
+
+def corridor_map(length_m: float = 16.0, width_m: float = 2.8, height_m: float = 4.0
+                 ) -> VoxelMap:
+    """A VoxelMap of a straight corridor along x: walls at y = 0 and y = width, floor, ceiling
+    (one voxel layer each, 0.2 m voxels, the solid faces of the map's outer layer, so the wall
+    voxel centres are at y = -0.1 and width + 0.1)."""
+    vox = 0.2
+    params = MapParams(voxel_size_m=vox, bounds_min_m=(-2.0, -vox, -vox),
+                       bounds_max_m=(length_m, width_m + vox, height_m + vox))
+    vmap = VoxelMap(params)
+    nx, ny, nz = vmap.shape
+    ijk = np.argwhere(np.ones((nx, ny, nz), dtype=bool))
+    shell = (ijk[:, 1] == 0) | (ijk[:, 1] == ny - 1) | (ijk[:, 2] == 0) | (ijk[:, 2] == nz - 1)
+    vmap.set_state(ijk[shell], OCCUPIED)
+    return vmap
+
+
+def fly(params: TrajectoryParams, path: WaypointPath, obstacles, duration_s: float,
+        chi0: np.ndarray | None = None):
+    """Receding-horizon flight: each solution's first period executed on the model."""
+    mpc = TacticalMpc(params, VEHICLE)
+    follower = PathFollower(mpc, path, 0.0)
+    pts = path.points_enu_m
+    heading = math.atan2(*(pts[1] - pts[0])[1::-1]) if len(pts) > 1 else 0.0
+    chi = chi_from_kinematics(pts[0], yaw_rad=heading) if chi0 is None else chi0
+    solutions = []
+    t = 0.0
+    for _ in range(round(duration_s / params.replan_period_s)):
+        sol = follower.plan(t, chi, obstacles)
+        solutions.append(sol)
+        t = round(t + params.replan_period_s, 9)
+        chi = sol.state_at(t)
+    return mpc, solutions
+
+
+def executed_positions(solutions, params) -> np.ndarray:
+    return np.array([s.states[params.replan_steps, POS] for s in solutions])
+
+
+# --------------------------------------------------------------------------------------------
+# Tactical behaviour (22): the corridor
+# --------------------------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def corridor_flights():
+    vmap = corridor_map()
+    # Waypoints 0.1 m off the centre line (y = 1.4 between wall voxel centres at -0.1 and 2.9)
+    # and 2 m above the floor of a 4 m tall corridor, so the nearest obstacle is unambiguous:
+    # the y = -0.1 wall, 1.4 m away.
+    path = WaypointPath(np.array([[0.0, 1.3, 2.0], [13.0, 1.3, 2.0]]))
+    out = {}
+    for name, params in (("reckless", RECKLESS), ("tactical", TACTICAL)):
+        _, sols = fly(params, path, vmap, 14.0)
+        out[name] = (vmap, executed_positions(sols, params), sols)
+    return out
+
+
+def test_reckless_flies_the_centre_of_a_corridor(corridor_flights) -> None:
+    _, pos, _ = corridor_flights["reckless"]
+    mid = pos[(pos[:, 0] > 2.0) & (pos[:, 0] < 11.0)]
+    assert len(mid) > 50
+    np.testing.assert_allclose(mid[:, 1], 1.3, atol=0.02)
+    np.testing.assert_allclose(mid[:, 2], 2.0, atol=0.02)
+
+
+def test_tactical_coasts_a_wall_of_the_corridor(corridor_flights) -> None:
+    _, reck, _ = corridor_flights["reckless"]
+    vmap, tac, _ = corridor_flights["tactical"]
+    mid_r = reck[(reck[:, 0] > 2.0) & (reck[:, 0] < 11.0)]
+    mid_t = tac[(tac[:, 0] > 2.0) & (tac[:, 0] < 11.0)]
+    d_reck = vmap.obstacle_distance(mid_r).mean()
+    d_tac = vmap.obstacle_distance(mid_t).mean()
+    # Measured distance to the nearest obstacle (the y = -0.1 wall) drops by a clear margin ...
+    assert d_tac < d_reck - 0.25
+    assert np.all(mid_t[:, 1] < 1.3 - 0.25)  # toward the nearer wall, all along
+    np.testing.assert_allclose(mid_t[:, 2], 2.0, atol=0.05)  # not toward floor or ceiling
+    # ... but the trajectory keeps the collision radius from every obstacle point
+    assert vmap.obstacle_distance(tac).min() >= TACTICAL.collision_radius_m - 0.01
+    # and still makes progress along the corridor
+    assert tac[-1, 0] > 12.5
+
+
+# --------------------------------------------------------------------------------------------
+# Constraint satisfaction
+# --------------------------------------------------------------------------------------------
+
+
+def room_with_pillar() -> PointObstacles:
+    """A 10 x 8 x 3 m room (walls as 0.2 m voxel centres) with a 1 x 1 m pillar."""
+    vox = 0.2
+    g = np.arange(-0.1, 10.2, vox)
+    h = np.arange(-0.1, 8.2, vox)
+    z = np.arange(-0.1, 3.2, vox)
+    pts = []
+    for a, b in ((g, z), ):
+        aa, bb = np.meshgrid(a, b)
+        pts += [np.stack([aa.ravel(), np.full(aa.size, y), bb.ravel()], 1) for y in (-0.1, 8.1)]
+    aa, bb = np.meshgrid(h, z)
+    pts += [np.stack([np.full(aa.size, x), aa.ravel(), bb.ravel()], 1) for x in (-0.1, 10.1)]
+    aa, bb = np.meshgrid(g, h)
+    pts += [np.stack([aa.ravel(), bb.ravel(), np.full(aa.size, zz)], 1) for zz in (-0.1, 3.1)]
+    px, py = np.meshgrid(np.arange(4.1, 5.0, vox), np.arange(3.1, 4.0, vox))
+    for zz in z:
+        pts.append(np.stack([px.ravel(), py.ravel(), np.full(px.size, zz)], 1))
+    return PointObstacles(np.vstack(pts))
+
+
+PILLAR_PATH = WaypointPath(np.array([[1.0, 2.0, 1.2], [6.0, 2.0, 1.2], [6.0, 6.0, 1.2],
+                                     [2.0, 6.0, 1.6]]))
+
+
+@pytest.fixture(scope="module")
+def pillar_flight():
+    obstacles = room_with_pillar()
+    mpc, sols = fly(TACTICAL, PILLAR_PATH, obstacles, 16.0)
+    return mpc, obstacles, sols
+
+
+def test_every_solution_satisfies_every_constraint(pillar_flight) -> None:
+    mpc, obstacles, sols = pillar_flight
+    p, n = TACTICAL, TACTICAL.horizon_steps
+    for sol in sols:
+        x = sol.states
+        # (13): the returned trajectory is the model's response to the inputs
+        local = mpc.discrete.simulate(x[0] - sol.offset, sol.inputs)
+        np.testing.assert_allclose(local + sol.offset, x, atol=1e-9)
+        # (17): every step in its corridor, and clear of every obstacle point
+        for j in range(1, n + 1):
+            corr = sol.corridors[sol.step_corridor[j - 1]]
+            assert corr.contains(x[j:j + 1, POS], tol_m=0.01)[0]
+        clearance = min(c.clearance_m for c in sol.corridors)
+        assert obstacles.obstacle_distance(x[1:, POS]).min() >= clearance - 0.01
+        # boxes (additions) and the yaw constraint (18)
+        tol = 1.01
+        first = slice(1, p.steps_per_stride + 1)
+        later = slice(p.steps_per_stride + 1, None)
+        for sl in (later,) if np.any(np.abs(x[0, VEL]) > p.max_speed_m_s) else (first, later):
+            assert np.all(np.abs(x[sl, VEL]) <= p.max_speed_m_s * tol)
+            assert np.all(np.abs(x[sl, ACC]) <= p.max_accel_m_s2 * tol)
+            assert np.all(np.abs(x[sl, JERK]) <= p.max_jerk_m_s3 * tol)
+            assert np.all(np.abs(x[sl, YAW_RATE]) <= p.max_yaw_rate_rad_s * tol)
+        assert np.all(np.abs(sol.yaw_accel_rad_s2[:n]) <= p.max_yaw_accel_rad_s2 * tol)
+        half = max(p.max_yaw_offset_rad, abs(x[0, YAW] - sol.yaw_target_rad) + 0.2)
+        assert np.all(np.abs(x[1:, YAW] - sol.yaw_target_rad) <= half + 0.01)
+        # boundary conditions (III-E)
+        np.testing.assert_allclose(x[-1, POS], sol.terminal_point_m, atol=0.05)
+        np.testing.assert_allclose(x[-1, ACC], sol.terminal_accel_m_s2, atol=0.05)
+        # vehicle limits along the plan (checked and reported)
+        assert sol.limits.ok
+        assert sol.info.max_row_violation <= 0.05
+
+
+def test_executed_flight_keeps_clear_and_within_limits(pillar_flight) -> None:
+    _, obstacles, sols = pillar_flight
+    samples = []
+    for sol in sols:
+        samples += sol.setpoints(50.0, t_from_s=sol.t0_s, duration_s=TACTICAL.replan_period_s)
+    pos = np.array([s.position_enu_m for s in samples])
+    assert obstacles.obstacle_distance(pos).min() >= TACTICAL.collision_radius_m - 0.02
+    rotors = np.array([s.rotor_thrusts_n for s in samples])
+    assert rotors.min() >= VEHICLE.thrust_min_n and rotors.max() <= VEHICLE.thrust_max_n
+    assert max(abs(s.roll_rad) for s in samples) <= VEHICLE.max_roll_rad
+    assert max(abs(s.pitch_rad) for s in samples) <= VEHICLE.max_pitch_rad
+    # It went round the corners: past the second corner toward the end point.
+    assert pos[-1, 1] > 5.0 and pos[-1, 0] < 5.0
+
+
+# --------------------------------------------------------------------------------------------
+# Boundary conditions (24)-(26)
+# --------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("wall_distance_m", [0.45, 1.05, 3.0])
+def test_final_acceleration_follows_25_in_each_band(wall_distance_m: float) -> None:
+    """A straight path along x with a wall parallel to it: the plan ends with r̈ = â(d) d̂."""
+    params = dataclasses.replace(TACTICAL, shelter_distance_m=0.6, open_distance_m=1.5,
+                                 open_final_accel_m_s2=1.0, final_accel_direction_blend=1.0)
+    y_wall = 2.0 - wall_distance_m
+    xs, zs = np.meshgrid(np.arange(-2.0, 20.0, 0.2), np.arange(0.0, 2.6, 0.2))
+    wall = np.stack([xs.ravel(), np.full(xs.size, y_wall), zs.ravel()], axis=1)
+    obstacles = PointObstacles(wall)
+    path = WaypointPath(np.array([[0.0, 2.0, 1.2], [15.0, 2.0, 1.2]]))
+    mpc = TacticalMpc(params, VEHICLE)
+    chi0 = chi_from_kinematics(path.at(2.0), vel_enu_m_s=[1.0, 0.0, 0.0])  # on schedule
+    sol = mpc.plan(0.0, chi0, path, 2.0, obstacles)
+    d = float(obstacles.obstacle_distance(sol.terminal_point_m[None])[0])
+    expected = final_accel_magnitude(d, params) * np.array([1.0, 0.0, 0.0])
+    np.testing.assert_allclose(sol.terminal_accel_m_s2, expected, atol=1e-9)
+    np.testing.assert_allclose(sol.states[-1, ACC], expected, atol=0.05)
+    band = {0.45: 0.0, 1.05: 0.5, 3.0: 1.0}[wall_distance_m]
+    assert np.linalg.norm(sol.states[-1, ACC]) == pytest.approx(band, abs=0.06)
+
+
+def test_path_end_brings_the_vehicle_to_rest() -> None:
+    path = WaypointPath(np.array([[0.0, 0.0, 1.2], [2.0, 0.0, 1.2]]))
+    mpc = TacticalMpc(RECKLESS, VEHICLE)
+    sol = mpc.plan(0.0, chi_from_kinematics([0.0, 0.0, 1.2]), path, 0.0, PointObstacles([]))
+    np.testing.assert_allclose(sol.states[-1, POS], [2.0, 0.0, 1.2], atol=0.05)
+    np.testing.assert_allclose(sol.states[-1, VEL], 0.0, atol=0.05)
+    np.testing.assert_allclose(sol.states[-1, ACC], 0.0, atol=0.05)
+
+
+# --------------------------------------------------------------------------------------------
+# Failures
+# --------------------------------------------------------------------------------------------
+
+
+def test_unavoidable_collision_raises_mpc_infeasible() -> None:
+    """Flying at full speed at a wall 0.6 m ahead: no trajectory stops in time."""
+    ys, zs = np.meshgrid(np.arange(-3.0, 3.0, 0.2), np.arange(0.0, 3.0, 0.2))
+    wall = PointObstacles(np.stack([np.full(ys.size, 1.0), ys.ravel(), zs.ravel()], axis=1))
+    path = WaypointPath(np.array([[0.0, 0.0, 1.2], [0.2, 0.0, 1.2]]))
+    mpc = TacticalMpc(TACTICAL, VEHICLE)
+    chi0 = chi_from_kinematics([0.0, 0.0, 1.2], vel_enu_m_s=[2.0, 0.0, 0.0])
+    with pytest.raises(MpcInfeasible) as err:
+        mpc.plan(0.0, chi0, path, 0.0, wall)
+    assert "infeasible" in err.value.reason or "breaks" in err.value.reason
+    # The failure does not poison the next solve: from rest it plans fine.
+    ok = mpc.plan(0.1, chi_from_kinematics([0.0, 0.0, 1.2]), path, 0.0, wall)
+    assert not ok.info.warm_started
+
+
+def test_osqp_failure_raises_mpc_infeasible_with_its_status() -> None:
+    params = dataclasses.replace(TACTICAL, osqp_max_iter=1)
+    path = WaypointPath(np.array([[0.0, 0.0, 1.2], [5.0, 0.0, 1.2]]))
+    with pytest.raises(MpcInfeasible) as err:
+        TacticalMpc(params, VEHICLE).plan(0.0, chi_from_kinematics([0, 0, 1.2]), path, 0.0,
+                                          PointObstacles([]))
+    assert err.value.status == "OSQP_MAX_ITER_REACHED"
+    assert "iteration limit" in err.value.reason
+
+
+def test_path_through_an_obstacle_raises_mpc_infeasible() -> None:
+    path = WaypointPath(np.array([[0.0, 0.0, 1.2], [4.0, 0.0, 1.2]]))
+    block = PointObstacles(np.array([[1.0, 0.0, 1.2]]))
+    with pytest.raises(MpcInfeasible, match="no collision corridor"):
+        TacticalMpc(TACTICAL, VEHICLE).plan(0.0, chi_from_kinematics([0, 0, 1.2]), path, 0.0,
+                                            block)
+
+
+def test_malformed_input_is_a_value_error() -> None:
+    path = WaypointPath(np.array([[0.0, 0.0, 1.2], [4.0, 0.0, 1.2]]))
+    mpc = TacticalMpc(TACTICAL, VEHICLE)
+    with pytest.raises(ValueError, match="chi0"):
+        mpc.plan(0.0, np.zeros(12), path, 0.0, PointObstacles([]))
+    with pytest.raises(ValueError, match="progress"):
+        mpc.plan(0.0, np.zeros(14), path, -1.0, PointObstacles([]))
+
+
+# --------------------------------------------------------------------------------------------
+# Numerics: fixed structure, weight updates, warm start, barrier
+# --------------------------------------------------------------------------------------------
+
+
+def test_constraint_matrix_is_built_once_and_weights_pushed_on_change() -> None:
+    path = WaypointPath(np.array([[0.0, 0.0, 1.2], [6.0, 0.0, 1.2], [6.0, 6.0, 1.2]]))
+    every = dataclasses.replace(TACTICAL, weight_update_tolerance=0.0)
+    mpc_every, sols = fly(every, path, PointObstacles([]), 2.0)
+    assert all(s.info.weights_updated for s in sols)
+    assert all(s.info.warm_started for s in sols[1:])
+    a_first = mpc_every.last_qp[2]
+    mpc_lazy, sols_lazy = fly(dataclasses.replace(TACTICAL, weight_update_tolerance=1e6),
+                              path, PointObstacles([]), 2.0)
+    assert mpc_lazy.n_weight_updates == 1  # the setup only
+    assert mpc_lazy.last_qp[2] is mpc_lazy._a_matrix
+    assert a_first.nnz == mpc_lazy.last_qp[2].nnz
+    # Held weights change the cost's curvature only, not its targets: the plans agree closely.
+    d = np.abs(sols[-1].states[:, POS] - sols_lazy[-1].states[:, POS]).max()
+    assert d < 0.1
+
+
+def test_barrier_weights_come_from_the_previous_solution() -> None:
+    path = WaypointPath(np.array([[0.0, 0.0, 1.2], [8.0, 0.0, 1.2]]))
+    params = dataclasses.replace(TACTICAL, weight_update_tolerance=0.0)
+    mpc = TacticalMpc(params, VEHICLE)
+    first = mpc.plan(0.0, chi_from_kinematics([0, 0, 1.2]), path, 0.0, PointObstacles([]))
+    np.testing.assert_array_equal(first.barrier_weights, 1.0)  # no previous solution: g = 1
+    second = mpc.plan(0.1, first.state_at(0.1), path, 0.1, PointObstacles([]))
+    g = barrier(first.flat, VEHICLE)
+    expected = np.minimum(1.0 / g[np.minimum(np.arange(params.horizon_steps) + 1,
+                                             params.horizon_steps)], params.barrier_weight_max)
+    np.testing.assert_allclose(second.barrier_weights, expected)
+    assert np.any(second.barrier_weights != 1.0)
+    # A previous solution that breaches a limit gets the capped weight.
+    tight = dataclasses.replace(VEHICLE, max_pitch_rad=1e-3)
+    g_tight = barrier(first.flat, tight)
+    assert np.any(g_tight == 0.0)
+
+
+def test_setpoints_sample_the_trajectory_at_the_control_rate() -> None:
+    path = WaypointPath(np.array([[0.0, 0.0, 1.2], [6.0, 2.0, 1.5]]))
+    sol = TacticalMpc(TACTICAL, VEHICLE).plan(3.0, chi_from_kinematics([0, 0, 1.2]), path, 0.0,
+                                              PointObstacles([]))
+    sps = sol.setpoints(50.0)
+    assert len(sps) == 50 * 3 + 1
+    np.testing.assert_allclose([s.time_s for s in sps], 3.0 + np.arange(151) / 50.0)
+    for k in (0, 5, 50, 150):
+        j = k // 5
+        np.testing.assert_allclose(sps[k].position_enu_m, sol.states[j, POS], atol=1e-9)
+        np.testing.assert_allclose(sps[k].vel_enu_m_s, sol.states[j, VEL], atol=1e-9)
+        np.testing.assert_allclose(sps[k].acc_enu_m_s2, sol.states[j, ACC], atol=1e-9)
+    for s in sps:
+        assert s.position_enu_m.shape == (3,) and s.rotor_thrusts_n.shape == (4,)
+        assert np.linalg.norm(s.quat_wxyz) == pytest.approx(1.0)
+        assert s.rotor_thrusts_n.sum() == pytest.approx(s.thrust_n)
+        assert s.thrust_n == pytest.approx(
+            VEHICLE.mass_kg * np.linalg.norm(s.acc_enu_m_s2 + np.array([0, 0, 9.80665])))
+    # Between samples the state is the exact ZOH response (continuous position and velocity).
+    pos = np.array([s.position_enu_m for s in sps])
+    assert np.max(np.linalg.norm(np.diff(pos, axis=0), axis=1)) < 0.05
