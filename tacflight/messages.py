@@ -132,3 +132,46 @@ class Setpoint:
     pitch_rad: float
     body_rates_rad_s: np.ndarray
     rotor_thrusts_n: np.ndarray
+
+
+def quat_to_euler(quat_wxyz: np.ndarray) -> tuple[float, float, float]:
+    """3-2-1 Tait-Bryan angles (roll φ, pitch θ, yaw ψ) [rad] of a unit quaternion ``[w, x, y, z]``
+    (body to world); the inverse of :func:`quat_from_euler`. φ, ψ in (-π, π], θ in [-π/2, π/2]."""
+    w, x, y, z = (float(v) for v in quat_wxyz)
+    roll = np.arctan2(2.0 * (w * x + y * z), 1.0 - 2.0 * (x * x + y * y))
+    pitch = np.arcsin(np.clip(2.0 * (w * y - x * z), -1.0, 1.0))
+    yaw = np.arctan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
+    return float(roll), float(pitch), float(yaw)
+
+
+@dataclass(frozen=True)
+class VehicleState:
+    """The vehicle's kinematic state at one instant: ground truth in the SITL, the flight
+    controller's estimate on the aircraft.
+
+    ``time_s``: when [s], on the producer's clock. ``position_enu_m``: shape (3,), r, ENU [m]
+    (the centre of mass). ``vel_enu_m_s``: shape (3,), ṙ in the world frame [m/s].
+    ``quat_wxyz``: shape (4,), unit quaternion ``[w, x, y, z]``, body to world.
+    ``body_rates_rad_s``: shape (3,), the angular velocity ω in the body frame (x forward,
+    y left, z up) [rad/s]. ``acc_enu_m_s2``: shape (3,), r̈ in the world frame [m/s²] (the
+    kinematic acceleration, not the specific force: 0 in hover), or ``None`` if unknown.
+    """
+
+    time_s: float
+    position_enu_m: np.ndarray
+    vel_enu_m_s: np.ndarray
+    quat_wxyz: np.ndarray
+    body_rates_rad_s: np.ndarray
+    acc_enu_m_s2: np.ndarray | None = None
+
+    def rotation(self) -> np.ndarray:
+        """Rotation matrix (3, 3) body to world."""
+        return quat_to_matrix(np.asarray(self.quat_wxyz))
+
+    def euler_rad(self) -> tuple[float, float, float]:
+        """(roll φ, pitch θ, yaw ψ) [rad], 3-2-1 Tait-Bryan (:func:`quat_to_euler`)."""
+        return quat_to_euler(np.asarray(self.quat_wxyz))
+
+    def pose(self) -> Pose:
+        """The :class:`Pose` (position and attitude) of this state."""
+        return Pose(np.asarray(self.position_enu_m), np.asarray(self.quat_wxyz))
