@@ -729,6 +729,79 @@ class VehicleParams:
 
 
 # --------------------------------------------------------------------------------------------
+# Guidance: the loop that wires map, goals, LPA* and the MPC (tacflight/guidance.py)
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class GuidanceParams:
+    """The guidance loop (:class:`tacflight.guidance.Guidance`): rates, take-off, landing and
+    timeouts. Times are on the caller's clock [s]."""
+
+    replan_rate_hz: float = 2.0
+    """Rate [Hz] at which the map's changes go to the planner (one distance transform), the
+    goal is checked (Algorithm 1) and the path is checked or replanned; sooner when the path
+    is blocked or finished. > 0. Default 2 (an EDT of a paper-size map costs ~20 ms)."""
+    setpoint_rate_hz: float = 50.0
+    """Rate [Hz] at which each MPC solution is sampled into setpoints (MAVLink wants >= 20 Hz).
+    > 0. Default 50."""
+    takeoff_climb_speed_m_s: float = 0.8
+    """Climb speed [m/s] from the floor to the home point's height. > 0. Default 0.8."""
+    takeoff_tolerance_m: float = 0.15
+    """Take-off (and the return) is complete within this distance [m] of the home point.
+    > 0. Default 0.15."""
+    initial_scan_rad: float = 6.283185307179586
+    """Yaw turned on the spot after take-off, before the first goal [rad] (the forward camera
+    sees around; 0 skips it). >= 0. Default 2π."""
+    scan_yaw_rate_rad_s: float = 0.8
+    """Yaw rate of that scan [rad/s]. > 0. Default 0.8."""
+    land_speed_m_s: float = 0.4
+    """Descent speed when landing [m/s]. > 0. Default 0.4."""
+    land_detect_s: float = 1.0
+    """Landed when the vertical speed has stayed below 0.1 m/s this long [s] while descending
+    (PX4's land detector, simplified). > 0. Default 1."""
+    home_tolerance_m: float = 0.3
+    """The return ends (landing starts) within this distance [m] of the home point, slower
+    than 0.3 m/s. > 0. Default 0.3."""
+    goal_timeout_s: float = 60.0
+    """A goal not reached (nor mapped) within this time [s] is given up (a new one is
+    selected). > 0. Default 60."""
+    max_goal_retries: int = 8
+    """New goals tried in one replanning tick after ``GoalUnreachable`` before waiting for
+    the next tick. Integer >= 1. Default 8."""
+    state_reset_distance_m: float = 0.5
+    """The MPC starts each solve from its own previous solution (a smooth reference) unless
+    that is farther than this [m] from the measured position; then from the measured state.
+    > 0. Default 0.5."""
+
+    flight_floor_below_home_m: float = 0.7
+    """The planner keeps to a band of heights: voxels whose centre lies more than this [m]
+    below the home point are blocked (a forward camera cannot see what lies under the
+    vehicle). > 0. Default 0.7."""
+    flight_ceiling_above_home_m: float = 1.0
+    """... and voxels more than this [m] above the home point (nor what lies above it).
+    > 0. Default 1.0."""
+
+    planning_margin_m: float = 0.15
+    """Extra clearance [m] the guidance asks of the planner on top of
+    ``planning.clearance_m``: the distance field LPA* sees is this much smaller (voxels in O
+    stay at 0), so paths keep room for the MPC's and the tracker's deviations. >= 0.
+    Default 0.15."""
+
+    def __post_init__(self) -> None:
+        p = "guidance"
+        for name in ("replan_rate_hz", "setpoint_rate_hz", "takeoff_climb_speed_m_s",
+                     "takeoff_tolerance_m", "scan_yaw_rate_rad_s", "land_speed_m_s",
+                     "land_detect_s", "home_tolerance_m", "goal_timeout_s",
+                     "state_reset_distance_m", "flight_floor_below_home_m",
+                     "flight_ceiling_above_home_m"):
+            check_positive(f"{p}.{name}", getattr(self, name))
+        check_nonnegative(f"{p}.initial_scan_rad", self.initial_scan_rad)
+        check_nonnegative(f"{p}.planning_margin_m", self.planning_margin_m)
+        _check_int(f"{p}.max_goal_retries", self.max_goal_retries, 1)
+
+
+# --------------------------------------------------------------------------------------------
 # The whole configuration and its loader
 # --------------------------------------------------------------------------------------------
 
@@ -743,6 +816,7 @@ class Config:
     planning: PlanningParams = field(default_factory=PlanningParams)
     trajectory: TrajectoryParams = field(default_factory=TrajectoryParams)
     vehicle: VehicleParams = field(default_factory=VehicleParams)
+    guidance: GuidanceParams = field(default_factory=GuidanceParams)
 
 
 def _convert(name: str, value: Any, hint: Any) -> Any:

@@ -1,0 +1,151 @@
+"""``tacflight sim``: a whole mission in the lockstep simulation, or the paper's Table I.
+
+``tacflight sim [--world PATH] [--preset NAME|PATH] [--seed N] [--json PATH] [--plot PATH]
+[--max-sim-time S] [--planner tactical|frontier] [--save-map PATH]`` flies one mission
+(:func:`sitl.mission.run_mission`) on the bundled default world when no world is given, shows
+a progress bar on a terminal and prints the figures. ``tacflight sim --table`` flies both of
+the paper's presets and the nearest-frontier baseline on a world and prints Table I as
+markdown, the paper's figures beside ours.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+from typing import Any
+
+DEFAULT_PRESET = "tactical-greedy"
+FRONTIER_PRESET = "reckless-systematic"
+"""The baseline flies with reckless settings (its goals are its own)."""
+
+# The paper's Table I (simulations 1 and 2, reference/paper.md); the frontier baseline is ours.
+PAPER_TABLE: dict[str, dict[str, float]] = {
+    "tactical-greedy": {"mean_obstacle_distance_m": 1.02, "std_obstacle_distance_m": 0.94,
+                        "distance_m": 221.85, "mission_time_s": 363.65,
+                        "exploration_rate_voxels_per_s": 445.87},
+    "reckless-systematic": {"mean_obstacle_distance_m": 3.92, "std_obstacle_distance_m": 2.78,
+                            "distance_m": 129.57, "mission_time_s": 306.52,
+                            "exploration_rate_voxels_per_s": 531.58},
+}
+"""The paper's figures, beside ours in ``--table`` (its own world, not ours)."""
+
+_ROWS = (
+    ("Avg. dist. from O [m]", "mean_obstacle_distance_m", "{:.2f}"),
+    ("Std. dist. from O [m]", "std_obstacle_distance_m", "{:.2f}"),
+    ("Dist. traveled [m]", "distance_m", "{:.2f}"),
+    ("Time [s]", "mission_time_s", "{:.2f}"),
+    ("Expl. rate [voxels/s]", "exploration_rate_voxels_per_s", "{:.2f}"),
+    ("Coverage [-]", "coverage", "{:.3f}"),
+    ("Heading reversals", "heading_reversals", "{:d}"),
+    ("Collisions", "collisions", "{:d}"),
+    ("Landed at start", "landed", "{}"),
+    ("Real-time factor", "realtime_factor", "{:.1f}"),
+)
+
+
+def _fly(args: argparse.Namespace, preset: str, planner: str) -> Any:
+    from sitl.mission import progress_bar, run_mission
+    from sitl.world import DEFAULT_WORLD, load_world
+    from tacflight.params import load_config
+
+    world_name = args.world or DEFAULT_WORLD
+    world = load_world(world_name)
+    config = load_config(preset)
+    bar = progress_bar()
+    result = run_mission(world, config, world_name=str(world_name), preset_name=preset,
+                         seed=args.seed, planner=planner, max_sim_time_s=args.max_sim_time,
+                         progress=bar)
+    if bar is not None:
+        sys.stderr.write("\n")
+    return world, result
+
+
+def _print_figures(figures: dict[str, Any]) -> None:
+    for key, value in figures.items():
+        if isinstance(value, float):
+            print(f"{key}: {value:.6g}")
+        else:
+            print(f"{key}: {value}")
+
+
+def _write_json(path: str, data: Any) -> None:
+    out = Path(path)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(data, indent=2) + "\n")
+
+
+def _cell(fmt: str, value: Any) -> str:
+    if value is None:
+        return "–"
+    try:
+        return fmt.format(value)
+    except (ValueError, TypeError):
+        return str(value)
+
+
+def table_markdown(runs: dict[str, dict[str, Any]]) -> str:
+    """Table I as markdown: one row per figure, for each run our figure and the paper's."""
+    names = list(runs)
+    head = "| | " + " | ".join(f"{n} (ours) | {n} (paper)" for n in names) + " |"
+    sep = "|---" * (1 + 2 * len(names)) + "|"
+    lines = [head, sep]
+    for label, key, fmt in _ROWS:
+        cells = []
+        for n in names:
+            cells.append(_cell(fmt, runs[n].get(key)))
+            cells.append(_cell(fmt, PAPER_TABLE.get(n, {}).get(key)))
+        lines.append(f"| {label} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def _run(args: argparse.Namespace) -> int:
+    if args.table:
+        runs: dict[str, dict[str, Any]] = {}
+        for name, preset, planner in (("tactical-greedy", "tactical-greedy", "tactical"),
+                                      ("reckless-systematic", "reckless-systematic", "tactical"),
+                                      ("frontier", FRONTIER_PRESET, "frontier")):
+            _, result = _fly(args, preset, planner)
+            runs[name] = result.figures
+        print(table_markdown(runs))
+        if args.json:
+            _write_json(args.json, runs)
+        return 0
+    preset = args.preset or (FRONTIER_PRESET if args.planner == "frontier" else DEFAULT_PRESET)
+    world, result = _fly(args, preset, args.planner)
+    _print_figures(result.figures)
+    if args.json:
+        _write_json(args.json, result.figures)
+    if args.save_map:
+        written = result.guidance.save_map(args.save_map)
+        print(f"map: {written}")
+    if args.plot:
+        from sitl.plot import plot_mission
+
+        plot_mission(world, result, args.plot)
+        print(f"plot: {args.plot}")
+    return 0 if result.figures["terminated"] == "covered" else 1
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+    """Add ``sim`` to the ``tacflight`` command line."""
+    sim = subparsers.add_parser("sim", help="fly a whole mission in the lockstep simulation")
+    sim.add_argument("--world", default=None,
+                     help="world file or bundled name (default: the bundled default world)")
+    sim.add_argument("--preset", default=None,
+                     help=f"config file or preset (default {DEFAULT_PRESET}; "
+                          f"{FRONTIER_PRESET} with --planner frontier)")
+    sim.add_argument("--seed", type=int, default=0, help="camera noise seed (0)")
+    sim.add_argument("--json", metavar="PATH", help="also write the figures as JSON")
+    sim.add_argument("--plot", metavar="PATH",
+                     help="draw the trajectory and the explored floor map (needs matplotlib)")
+    sim.add_argument("--save-map", metavar="PATH", help="save the map (.npz)")
+    sim.add_argument("--max-sim-time", type=float, default=1800.0,
+                     help="give up after this much sim time [s] (1800)")
+    sim.add_argument("--planner", choices=("tactical", "frontier"), default="tactical",
+                     help="goal selection: the preset's Algorithm 1, or the nearest-frontier "
+                          "baseline")
+    sim.add_argument("--table", action="store_true",
+                     help="fly both paper presets and the frontier baseline; print Table I")
+    sim.set_defaults(func=_run)

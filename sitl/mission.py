@@ -1,0 +1,203 @@
+"""A whole mission in process, in lockstep (no wall clock): take-off, exploration until
+coverage, return to the start and landing, and the figures of the paper's Table I.
+
+The loop runs on the sim clock at the tracker's rate (``tracker_rate_hz``, 250 Hz by default):
+
+* the camera renders a frame at the vehicle's current (true) pose every ``1 / camera.rate_hz``
+  and hands it to :meth:`tacflight.guidance.Guidance.on_depth`;
+* the guidance is stepped every ``1 / guidance.setpoint_rate_hz`` with the true vehicle state
+  (its own rates decide when to replan and re-solve the MPC);
+* the PX4-like :class:`~sitl.tracker.SetpointTracker` turns the latest setpoint into rotor
+  thrusts every tick, and the :class:`~sitl.quadrotor.Quadrotor` integrates (8) at its own rate
+  (400 Hz) up to the next tick.
+
+The run ends when the guidance has landed back at the start (``covered``), at the first
+collision (``collision``), when no voxel has been explored for ``stuck_after_s`` while
+exploring (``stuck``), or at ``max_sim_time_s`` (``timeout``). Same world, config and seed:
+same result (the wall times aside).
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from sitl.camera import DepthCamera
+from sitl.metrics import Track, mission_metrics
+from sitl.quadrotor import Quadrotor, QuadrotorSimParams
+from sitl.tracker import SetpointTracker, TrajectorySetpoint
+from sitl.world import World
+from tacflight.guidance import Guidance, Phase
+from tacflight.params import Config
+
+PLANNERS = ("tactical", "frontier")
+"""Goal sources: ``tactical`` (Algorithm 1 of the preset) and ``frontier`` (the
+nearest-frontier baseline, Yamauchi 1997)."""
+
+
+@dataclass
+class MissionResult:
+    """What one mission produced: the JSON ``figures``, the sampled ``track``, the final
+    ``guidance`` (map, counters, events) and the ``phases`` (K,) at the track's samples."""
+
+    figures: dict[str, Any]
+    track: Track
+    guidance: Guidance
+    phases: list[str] = field(default_factory=list)
+
+
+def run_mission(
+    world: World,
+    config: Config,
+    *,
+    world_name: str = "",
+    preset_name: str = "",
+    seed: int = 0,
+    planner: str = "tactical",
+    max_sim_time_s: float = 1800.0,
+    tracker_rate_hz: float = 250.0,
+    record_rate_hz: float = 10.0,
+    stuck_after_s: float = 120.0,
+    progress: Callable[[float, float, str], None] | None = None,
+) -> MissionResult:
+    """Fly one mission (module docstring) and measure it.
+
+    ``planner``: one of :data:`PLANNERS`. ``progress(t_s, coverage, phase)``: called about
+    once a sim second (e.g. a progress bar). Raises ``ValueError`` for an unknown planner.
+    """
+    if planner not in PLANNERS:
+        raise ValueError(f"planner must be one of {', '.join(PLANNERS)}, got {planner!r}")
+    wall0 = time.perf_counter()
+    voxel = config.map.voxel_size_m
+    bounds = world.map_bounds(voxel)
+    home = np.asarray(world.start_m, dtype=float)
+    goal_source = None
+    if planner == "frontier":
+        from tacflight.exploration.frontier import FrontierSelector
+
+        goal_source = FrontierSelector(world.grid(voxel))
+    guidance = Guidance(config, bounds, home, goal_source)
+    quad = Quadrotor(config.vehicle, QuadrotorSimParams(), world)
+    quad.arm()
+    tracker = SetpointTracker(config.vehicle)
+    camera = DepthCamera(config.camera, world, seed=seed)
+    free_obs, occ_obs = world.observable(guidance.map.grid)
+    observable = free_obs | occ_obs
+    n_observable = int(np.count_nonzero(observable))
+
+    dt = 1.0 / tracker_rate_hz
+    cam_every = max(1, round(tracker_rate_hz / config.camera.rate_hz))
+    sp_every = max(1, round(tracker_rate_hz / config.guidance.setpoint_rate_hz))
+    rec_every = max(1, round(tracker_rate_hz / record_rate_hz))
+    prog_every = round(tracker_rate_hz)
+    n_max = math.floor(max_sim_time_s * tracker_rate_hz)
+    times: list[float] = []
+    positions: list[np.ndarray] = []
+    phases: list[str] = []
+    terminated = "timeout"
+    last_explored = -1
+    last_progress_t = 0.0
+    explored_at_cov: int | None = None
+    setpoint = None
+    k = 0
+    for k in range(n_max + 1):
+        t = k * dt
+        state = quad.state
+        if k % cam_every == 0:
+            pose = state.pose()
+            guidance.on_depth(camera.frame(pose, t), pose)
+        if k % sp_every == 0 or setpoint is None:
+            setpoint = guidance.step(t, state)
+        if k % rec_every == 0:
+            times.append(t)
+            positions.append(state.position_enu_m.copy())
+            phases.append(guidance.phase.value)
+        if "covered" in guidance.events and explored_at_cov is None:
+            explored_at_cov = int(np.count_nonzero(observable & guidance.map.explored))
+        if k % prog_every == 0:
+            if guidance.phase in (Phase.EXPLORE, Phase.HOLD) and explored_at_cov is None:
+                explored = int(np.count_nonzero(guidance.map.state))
+                if explored > last_explored:
+                    last_explored, last_progress_t = explored, t
+                elif t - last_progress_t > stuck_after_s:
+                    terminated = "stuck"
+                    break
+            if progress is not None:
+                cov = int(np.count_nonzero(observable & guidance.map.explored)) / max(
+                    1, n_observable)
+                progress(t, cov, guidance.phase.value)
+        if quad.crashed:
+            terminated = "collision"
+            break
+        if guidance.phase is Phase.DONE and quad.landed:
+            quad.disarm()
+            terminated = "covered"
+            break
+        rotors = tracker.update(t, state, TrajectorySetpoint.from_setpoint(setpoint),
+                                landed=quad.landed)
+        quad.advance_to(t + dt, rotors)
+    t_end = k * dt
+    if not times or times[-1] < t_end:
+        times.append(t_end)
+        positions.append(quad.position_enu_m.copy())
+        phases.append(guidance.phase.value)
+    wall = time.perf_counter() - wall0
+    track = Track(np.asarray(times), np.asarray(positions))
+    if explored_at_cov is None:
+        explored_at_cov = int(np.count_nonzero(observable & guidance.map.explored))
+    ev = guidance.events
+    figures: dict[str, Any] = {
+        "world": world_name or world.name,
+        "preset": preset_name,
+        "planner": planner,
+        "seed": seed,
+        "voxel_size_m": voxel,
+    }
+    explored_final = int(np.count_nonzero(observable & guidance.map.explored))
+    figures.update(mission_metrics(
+        world, track, explored_observable=explored_final, observable=n_observable,
+        voxel_size_m=voxel, t_takeoff_s=ev.get("takeoff", 0.0), t_covered_s=ev.get("covered"),
+        t_end_s=t_end))
+    # Coverage of the map the mission hands over (at touchdown), and at the end of exploration
+    # (the paper's mission time); the rates are of the latter.
+    figures["coverage_at_mission_end"] = explored_at_cov / max(1, n_observable)
+    mt = figures["mission_time_s"]
+    figures["exploration_rate_voxels_per_s"] = explored_at_cov / mt if mt else 0.0
+    figures["exploration_rate_m3_per_s"] = explored_at_cov * voxel**3 / mt if mt else 0.0
+    figures.update({
+        "collisions": quad.collisions,
+        "landed": bool(quad.landed and guidance.phase is Phase.DONE),
+        "landing_error_m": float(np.linalg.norm(quad.position_enu_m[:2] - home[:2])),
+        "sim_time_s": t_end,
+        "wall_s": wall,
+        "realtime_factor": t_end / wall if wall > 0 else math.inf,
+        "terminated": terminated,
+        "counters": guidance.counters.as_dict(),
+    })
+    return MissionResult(figures, track, guidance, phases)
+
+
+WALL_KEYS = ("wall_s", "realtime_factor")
+"""Figures that depend on the wall clock (left out when comparing runs for determinism)."""
+
+
+def progress_bar(stream: Any = None) -> Callable[[float, float, str], None] | None:
+    """A one-line progress bar on ``stream`` (default stderr) if it is a terminal, else None."""
+    out = sys.stderr if stream is None else stream
+    if not (hasattr(out, "isatty") and out.isatty()):
+        return None
+
+    def show(t_s: float, coverage: float, phase: str) -> None:
+        width = 30
+        filled = round(width * min(1.0, coverage))
+        bar = "#" * filled + "-" * (width - filled)
+        out.write(f"\r[{bar}] {100 * coverage:5.1f} %  sim {t_s:7.1f} s  {phase:<8}")
+        out.flush()
+
+    return show

@@ -1,0 +1,630 @@
+"""The guidance loop: map -> goal -> path -> trajectory; ``step(t, state) -> Setpoint``.
+
+One :class:`Guidance` object wires the pure components at their own rates (DESIGN.md, data
+flow), with time passed in as an argument (no clock here):
+
+* :meth:`Guidance.on_depth` integrates a depth frame into the :class:`VoxelMap` (camera rate)
+  and remembers the voxels that entered or left O;
+* every ``1 / guidance.replan_rate_hz`` (or at once when a new obstacle lands near the path,
+  the path ends, or the MPC keeps failing) :meth:`Guidance.step` hands the map's changes to
+  LPA* (one distance transform), refreshes the MPC's snapshot of the map, checks the goal
+  (Algorithm 1: a new goal when the goal voxel was mapped, the vehicle is in it, the goal
+  timed out or LPA* reports it unreachable) and plans a new path when the goal changed or the
+  path is blocked;
+* every ``trajectory.replan_period_s`` it re-solves the MPC along the path, from its own
+  previous solution (a smooth reference) unless the vehicle has strayed farther than
+  ``guidance.state_reset_distance_m`` from it, and samples the solution into setpoints at
+  ``guidance.setpoint_rate_hz``; between solves :meth:`Guidance.step` returns those samples.
+
+The MPC queries a frozen copy of the map taken at the replanning ticks (its corridors are
+cached per map version, and a live map changes at every frame).
+
+Phases (:class:`Phase`): ``TAKEOFF`` (climb to the home point, then turn on the spot by
+``guidance.initial_scan_rad``), ``EXPLORE``, ``RETURN`` (after coverage: LPA* to the home
+point), ``LAND`` (descend until the vertical speed stays near 0), ``DONE``; ``HOLD`` while the
+MPC has no solution.
+
+Typed failures and their fallbacks (DESIGN.md, principle 6): ``MpcInfeasible`` -> hold the
+current position (and, after three in a row, a new path from where the vehicle is);
+``GoalUnreachable`` -> a new goal; ``PlanTimeout`` -> keep the last path (the search resumes
+next tick); ``StartOccupied`` -> keep the last path. Every fallback has a counter in
+:class:`GuidanceCounters`.
+
+The goal source is Algorithm 1 (:class:`~tacflight.exploration.GoalSelector`) by default;
+any object with its ``select``/``goal_detected`` interface works, e.g. the nearest-frontier
+baseline :class:`~tacflight.exploration.frontier.FrontierSelector`.
+
+:func:`save_map` / :func:`load_map` keep a map in tacflight's own ``.npz`` format.
+"""
+
+from __future__ import annotations
+
+import copy
+import enum
+import math
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any, Protocol
+
+import numpy as np
+
+from tacflight.exploration import GoalSelector
+from tacflight.mapping import FREE, OCCUPIED, VoxelMap
+from tacflight.messages import DepthFrame, Pose, Setpoint, VehicleState, quat_from_euler
+from tacflight.params import Config, MapParams
+from tacflight.planning import GoalUnreachable, LpaStarPlanner, PlanTimeout, StartOccupied
+from tacflight.trajectory import (
+    MpcInfeasible,
+    MpcSolution,
+    PathFollower,
+    TacticalMpc,
+    WaypointPath,
+    chi_from_kinematics,
+)
+from tacflight.trajectory.flatness import GRAVITY_M_S2
+
+MAP_FORMAT_VERSION = 1
+"""Version of the ``.npz`` map format written by :func:`save_map`."""
+
+_MAX_INFEASIBLE_IN_A_ROW = 3
+"""MPC failures in a row after which the path is replanned from where the vehicle is."""
+
+
+class Phase(enum.Enum):
+    """What the guidance is doing."""
+
+    TAKEOFF = "takeoff"
+    EXPLORE = "explore"
+    RETURN = "return"
+    LAND = "land"
+    DONE = "done"
+    HOLD = "hold"
+
+
+class GoalSource(Protocol):
+    """What the guidance asks of a goal selector (Algorithm 1 or the frontier baseline)."""
+
+    def select(self, voxel_map: VoxelMap, position_m: np.ndarray, direction: np.ndarray,
+               traversable: np.ndarray) -> Any:
+        """The next goal (with ``goal_enu_m`` (3,) and ``goal_voxel`` (3,)), or ``None`` when
+        the map is covered."""
+        ...
+
+    def goal_detected(self, voxel_map: VoxelMap) -> bool:
+        """Whether the current goal's voxel has been mapped."""
+        ...
+
+
+@dataclass
+class GuidanceCounters:
+    """Health of each stage (monotone counters)."""
+
+    frames: int = 0
+    """Depth frames integrated."""
+    bad_frames: int = 0
+    """Depth frames rejected by the map (``ValueError``)."""
+    replans: int = 0
+    """Replanning ticks (map -> planner, goal check)."""
+    goals: int = 0
+    """Goals selected."""
+    paths: int = 0
+    """Paths handed to the MPC."""
+    blocked_paths: int = 0
+    """Paths found blocked by the map and replanned."""
+    goal_unreachable: int = 0
+    """``GoalUnreachable`` from LPA* (-> new goal)."""
+    goal_timeouts: int = 0
+    """Goals given up after ``goal_timeout_s``."""
+    plan_timeouts: int = 0
+    """``PlanTimeout`` from LPA* (-> keep the last path)."""
+    start_occupied: int = 0
+    """``StartOccupied`` from LPA* (-> keep the last path)."""
+    mpc_solves: int = 0
+    """MPC solutions."""
+    mpc_infeasible: int = 0
+    """``MpcInfeasible`` (-> hold)."""
+    state_resets: int = 0
+    """MPC solves started from the measured state instead of the previous solution."""
+
+    def as_dict(self) -> dict[str, int]:
+        """The counters as a plain dict."""
+        return asdict(self)
+
+
+class Guidance:
+    """The guidance loop (module docstring).
+
+    ``config``: every component's parameters (``config.map``'s bounds are replaced by
+    ``map_bounds``). ``map_bounds``: (min (3,), max (3,)) of the map volume V, ENU [m].
+    ``home_enu_m``: (3,) the hover point above the take-off spot [m]: take-off climbs to it,
+    the mission returns to it and lands below it. ``goal_source``: the goal selector
+    (default Algorithm 1 on ``config.exploration``).
+    """
+
+    def __init__(self, config: Config, map_bounds: tuple[Any, Any], home_enu_m: Any,
+                 goal_source: GoalSource | None = None) -> None:
+        self.config = config
+        self.params = config.guidance
+        lo, hi = map_bounds
+        self.map = VoxelMap(config.map.with_bounds(tuple(lo), tuple(hi)))
+        self.planner = LpaStarPlanner(self.map.grid, config.planning)
+        self.goals: GoalSource = (goal_source if goal_source is not None
+                                  else GoalSelector(config.exploration, self.map.grid))
+        self.mpc = TacticalMpc(config.trajectory, config.vehicle)
+        self.home_enu_m = np.asarray(home_enu_m, dtype=float).copy()
+        if self.home_enu_m.shape != (3,) or not np.all(np.isfinite(self.home_enu_m)):
+            raise ValueError(f"home_enu_m must be 3 finite numbers, got {home_enu_m!r}")
+        zc = self.map.grid.centers()[2]
+        self._out_of_band = ((zc < self.home_enu_m[2] - self.params.flight_floor_below_home_m)
+                             | (zc > self.home_enu_m[2] + self.params.flight_ceiling_above_home_m))
+        self.planner.update_map(self._banded(self.map.distance_grid()), None)
+        self.counters = GuidanceCounters()
+        self.phase = Phase.TAKEOFF
+        self.events: dict[str, float] = {}
+        """Times [s] of the mission's milestones: ``takeoff``, ``explore`` (scan done),
+        ``covered``, ``home`` (landing starts), ``done`` (landed)."""
+        self.goal_enu_m: np.ndarray | None = None
+        self.path: WaypointPath | None = None
+        self.solution: MpcSolution | None = None
+
+        self._period = config.trajectory.replan_period_s
+        self._resume = Phase.EXPLORE
+        self._pending_o: list[np.ndarray] = []
+        self._snapshot: VoxelMap = copy.deepcopy(self.map)
+        self._next_replan_t = -math.inf
+        self._replan_now = False
+        self._mpc_t0 = 0.0
+        self._mpc_n = 0
+        self._follower: PathFollower | None = None
+        self._vertices: np.ndarray | None = None
+        self._near_path: np.ndarray | None = None
+        self._goal_t0 = 0.0
+        self._goal_voxel: np.ndarray | None = None
+        self._pred: np.ndarray | None = None
+        self._setpoints: list[Setpoint] = []
+        self._infeasible_run = 0
+        self._hold_pos: np.ndarray | None = None
+        self._hold_yaw = 0.0
+        self._takeoff: dict[str, float] = {}
+        self._land: dict[str, float] = {}
+
+    # ----------------------------------------------------------------------------------------
+    # Inputs
+    # ----------------------------------------------------------------------------------------
+
+    def on_depth(self, frame: DepthFrame, pose: Pose) -> None:
+        """Integrate a depth frame taken from ``pose`` (camera = body axes, ENU) into the map.
+
+        A frame the map rejects is counted (``counters.bad_frames``) and dropped. A new
+        obstacle near the current path brings the next replanning tick forward to the next
+        :meth:`step`.
+        """
+        try:
+            update = self.map.integrate(frame, pose)
+        except ValueError:
+            self.counters.bad_frames += 1
+            return
+        self.counters.frames += 1
+        added, removed = update.occupied_added, update.occupied_removed
+        if added.size or removed.size:
+            self._pending_o.append(np.concatenate([added, removed]))
+            if (self._near_path is not None and added.size
+                    and bool(np.any(np.isin(added, self._near_path)))):
+                self._replan_now = True
+
+    # ----------------------------------------------------------------------------------------
+    # The loop
+    # ----------------------------------------------------------------------------------------
+
+    def step(self, t_s: float, state: VehicleState) -> Setpoint:
+        """The setpoint for time ``t_s`` [s] given the vehicle's ``state`` (ENU).
+
+        Call at the setpoint rate or faster; the expensive work runs at its own rates (module
+        docstring).
+        """
+        t = float(t_s)
+        pos = np.asarray(state.position_enu_m, dtype=float)
+        if self.phase is Phase.TAKEOFF:
+            return self._takeoff_step(t, state)
+        if self.phase is Phase.LAND:
+            return self._land_step(t, state)
+        if self.phase is Phase.DONE:
+            return _kinematic_setpoint(t, pos - np.array([0.0, 0.0, 0.3]), np.zeros(3),
+                                       state.euler_rad()[2], 0.0, self.config)
+        if self._replan_now or t >= self._next_replan_t:
+            self._replan(t, state)
+            if self.phase in (Phase.LAND, Phase.DONE):
+                return self.step(t, state)
+        while self._mpc_t0 + self._mpc_n * self._period <= t + 1e-9:
+            t_mpc = self._mpc_t0 + self._mpc_n * self._period
+            self._mpc_n += 1
+            self._mpc_tick(t_mpc, state)
+        return self._sample(t, state)
+
+    # ----------------------------------------------------------------------------------------
+    # Phases
+    # ----------------------------------------------------------------------------------------
+
+    def _takeoff_step(self, t: float, state: VehicleState) -> Setpoint:
+        gp = self.params
+        pos = np.asarray(state.position_enu_m, dtype=float)
+        tk = self._takeoff
+        if not tk:
+            yaw = state.euler_rad()[2]
+            tk.update(t0=t, z0=float(pos[2]), yaw0=yaw, x=float(pos[0]), y=float(pos[1]))
+            self.events["takeoff"] = t
+        z_home = float(self.home_enu_m[2])
+        z_sp = min(z_home, tk["z0"] + gp.takeoff_climb_speed_m_s * (t - tk["t0"]))
+        vz = gp.takeoff_climb_speed_m_s if z_sp < z_home else 0.0
+        target = np.array([tk["x"], tk["y"], z_sp])
+        yaw, yaw_rate = tk["yaw0"], 0.0
+        if "scan_t0" not in tk and z_sp >= z_home and abs(pos[2] - z_home) < gp.takeoff_tolerance_m:
+            tk["scan_t0"] = t
+        if "scan_t0" in tk:
+            turned = gp.scan_yaw_rate_rad_s * (t - tk["scan_t0"])
+            if turned >= gp.initial_scan_rad:
+                self._start_phase(Phase.EXPLORE, t, state)
+                self.events["explore"] = t
+                return self.step(t, state)
+            yaw, yaw_rate = tk["yaw0"] + turned, gp.scan_yaw_rate_rad_s
+        return _kinematic_setpoint(t, target, np.array([0.0, 0.0, vz]), yaw, yaw_rate,
+                                   self.config)
+
+    def _land_step(self, t: float, state: VehicleState) -> Setpoint:
+        gp = self.params
+        pos = np.asarray(state.position_enu_m, dtype=float)
+        ld = self._land
+        if not ld:
+            ld.update(t0=t, z0=float(pos[2]), x=float(pos[0]), y=float(pos[1]),
+                      yaw=state.euler_rad()[2], still=0.0, last=t)
+            self.events["home"] = t
+        dt = t - ld["last"]
+        ld["last"] = t
+        if t - ld["t0"] > 1.0 and abs(float(state.vel_enu_m_s[2])) < 0.1:
+            ld["still"] += dt
+        else:
+            ld["still"] = 0.0
+        if ld["still"] >= gp.land_detect_s:
+            self.phase = Phase.DONE
+            self.events["done"] = t
+        z_sp = max(ld["z0"] - gp.land_speed_m_s * (t - ld["t0"]), float(pos[2]) - 0.3)
+        return _kinematic_setpoint(t, np.array([ld["x"], ld["y"], z_sp]),
+                                   np.array([0.0, 0.0, -gp.land_speed_m_s]), ld["yaw"], 0.0,
+                                   self.config)
+
+    def _start_phase(self, phase: Phase, t: float, state: VehicleState) -> None:
+        self.phase = phase
+        self._resume = phase
+        self._clear_path()
+        self.goal_enu_m = None
+        self._goal_voxel = None
+        self._replan_now = True
+        self._mpc_t0, self._mpc_n = t, 0
+        self._pred = None
+        self._hold(t, state)
+
+    # ----------------------------------------------------------------------------------------
+    # Replanning tick: map -> planner, goal, path
+    # ----------------------------------------------------------------------------------------
+
+    def _banded(self, distance_m: np.ndarray) -> np.ndarray:
+        """The distance field LPA* sees: less ``guidance.planning_margin_m``, and with the voxels
+        outside the height band set just above 0: blocked for the planner (below the
+        clearance) but not in O (a start there may plan out)."""
+        out = np.array(distance_m, dtype=float)
+        margin = self.params.planning_margin_m
+        if margin > 0:
+            free = out > 0
+            out[free] = np.maximum(out[free] - margin, 1e-3)
+        band = self._out_of_band
+        out[:, :, band] = np.minimum(out[:, :, band], 1e-3)
+        return out
+
+    def _replan(self, t: float, state: VehicleState) -> None:
+        gp = self.params
+        self._next_replan_t = t + 1.0 / gp.replan_rate_hz
+        self._replan_now = False
+        self.counters.replans += 1
+        if self._pending_o:
+            changed = np.unique(np.concatenate(self._pending_o))
+            self._pending_o.clear()
+            self.planner.update_map(self._banded(self.map.distance_grid()), changed)
+        if self._snapshot.version != self.map.version:
+            self.map.distance_grid()  # computed once, carried into the copy
+            self._snapshot = copy.deepcopy(self.map)
+        pos = np.asarray(state.position_enu_m, dtype=float)
+        mission = self._resume
+        if mission is Phase.RETURN:
+            self._replan_return(t, state, pos)
+            return
+        need_goal = self.goal_enu_m is None or self.goals.goal_detected(self.map)
+        if not need_goal and self._goal_voxel is not None:
+            here = self.map.grid.index_of(pos.reshape(1, 3))[0]
+            need_goal = bool(np.array_equal(here, self._goal_voxel))
+        if not need_goal and t - self._goal_t0 > gp.goal_timeout_s:
+            self.counters.goal_timeouts += 1
+            need_goal = True
+        if not need_goal and self._path_done(t, pos):
+            need_goal = True
+        for _ in range(gp.max_goal_retries):
+            if need_goal:
+                direction = _direction_of(state)
+                choice = self.goals.select(self.map, pos, direction,
+                                           self.planner.graph.traversable_grid())
+                if choice is None:
+                    self.events["covered"] = t
+                    self._start_phase(Phase.RETURN, t, state)
+                    self._replan_return(t, state, pos)
+                    return
+                self.counters.goals += 1
+                self.goal_enu_m = np.asarray(choice.goal_enu_m, dtype=float).copy()
+                self._goal_voxel = np.asarray(choice.goal_voxel).copy()
+                self._goal_t0 = t
+                self._clear_path()
+                need_goal = False
+            if self.path is not None and not self._path_blocked():
+                return
+            outcome = self._plan_to(self.goal_enu_m, t, state, pos)
+            if outcome != "unreachable":
+                return
+            need_goal = True
+
+    def _replan_return(self, t: float, state: VehicleState, pos: np.ndarray) -> None:
+        gp = self.params
+        speed = float(np.linalg.norm(state.vel_enu_m_s))
+        if (float(np.linalg.norm(pos - self.home_enu_m)) < gp.home_tolerance_m
+                and speed < 0.3):
+            self.phase = Phase.LAND
+            self._clear_path()
+            return
+        if self.path is not None and not self._path_blocked() and not self._path_done(t, pos):
+            return
+        outcome = self._plan_to(self.home_enu_m, t, state, pos)
+        if outcome == "unreachable" or (outcome == "here" and speed < 0.3):
+            # Home cannot be reached (or we are in its voxel): land where we are.
+            self.phase = Phase.LAND
+            self._clear_path()
+
+    def _plan_to(self, goal: np.ndarray | None, t: float, state: VehicleState,
+                 pos: np.ndarray) -> str:
+        """Plan and hand a new path to the MPC: "ok", "here" (already in the goal's voxel),
+        "unreachable", or "kept" (timeout / start occupied: the last path stays)."""
+        if goal is None:
+            return "unreachable"
+        try:
+            plan = self.planner.plan(pos, goal)
+        except GoalUnreachable:
+            self.counters.goal_unreachable += 1
+            return "unreachable"
+        except PlanTimeout:
+            self.counters.plan_timeouts += 1
+            return "kept"
+        except StartOccupied:
+            self.counters.start_occupied += 1
+            return "kept"
+        wps = np.asarray(plan.waypoints_enu_m, dtype=float)
+        if len(wps) < 2:
+            return "here" if self._resume is Phase.RETURN else "unreachable"
+        self._set_path(wps, plan.vertices, t, state)
+        return "ok"
+
+    def _set_path(self, waypoints: np.ndarray, vertices: np.ndarray, t: float,
+                  state: VehicleState) -> None:
+        start = np.asarray(state.position_enu_m, dtype=float)
+        vel = np.asarray(state.vel_enu_m_s, dtype=float)
+        if self._pred is not None:
+            start, vel = self._pred[0:3].copy(), self._pred[3:6].copy()
+        pts = [start, *waypoints[1:]]
+        progress0 = 0.0
+        tp = self.config.trajectory
+        speed = float(np.linalg.norm(vel))
+        v_start = tp.corner_speed_fraction_min * self.mpc.nominal_speed_m_s
+        if speed > v_start:
+            # A run-up behind the vehicle, so the path's clock starts at the current speed
+            # rather than at the slow end-of-path speed.
+            run = min(1.0, (speed * speed - v_start * v_start) / (2.0 * tp.path_accel_m_s2))
+            if run > 0.02:
+                pts.insert(0, start - vel / speed * run)
+                progress0 = run
+        self.path = WaypointPath(np.asarray(pts))
+        self._follower = PathFollower(self.mpc, self.path, self._next_mpc_time(t), progress0)
+        self._vertices = np.asarray(vertices)
+        self._near_path = self._neighbourhood(self._vertices)
+        self.counters.paths += 1
+
+    def _clear_path(self) -> None:
+        self.path = None
+        self._follower = None
+        self._vertices = None
+        self._near_path = None
+
+    def _path_blocked(self) -> bool:
+        if self._vertices is None:
+            return True
+        weights = self.planner.graph.weight_np[self._vertices[1:]]
+        blocked = bool(np.any(np.isinf(weights)))
+        if blocked:
+            self.counters.blocked_paths += 1
+        return blocked
+
+    def _path_done(self, t: float, pos: np.ndarray) -> bool:
+        if self._follower is None or self.path is None:
+            return True
+        end = self.path.points_enu_m[-1]
+        return self._follower.finished(t) and float(np.linalg.norm(pos - end)) < 0.5
+
+    def _neighbourhood(self, vertices: np.ndarray) -> np.ndarray:
+        """Flat map indices of the voxels within the clearance (plus one voxel) of a path."""
+        grid = self.map.grid
+        ijk = self.planner.graph.ijk_of_vertex(vertices)
+        r = math.ceil(self.config.planning.clearance_m / grid.voxel_size_m) + 1
+        d = np.arange(-r, r + 1)
+        offs = np.stack(np.meshgrid(d, d, d, indexing="ij"), axis=-1).reshape(-1, 3)
+        near = (ijk[:, None, :] + offs[None, :, :]).reshape(-1, 3)
+        near = near[grid.in_bounds(near)]
+        return np.unique(grid.flat(near))
+
+    # ----------------------------------------------------------------------------------------
+    # MPC tick and setpoints
+    # ----------------------------------------------------------------------------------------
+
+    def _next_mpc_time(self, t: float) -> float:
+        return self._mpc_t0 + self._mpc_n * self._period if self._mpc_n else t
+
+    def _mpc_tick(self, t: float, state: VehicleState) -> None:
+        if self._follower is None:
+            self._hold(t, state)
+            return
+        pos = np.asarray(state.position_enu_m, dtype=float)
+        chi0 = self._pred
+        if chi0 is None or float(np.linalg.norm(chi0[0:3] - pos)) > \
+                self.params.state_reset_distance_m:
+            if chi0 is not None:
+                self.counters.state_resets += 1
+            chi0 = _chi_of_state(state)
+        try:
+            sol = self._follower.plan(t, chi0, self._snapshot)
+        except MpcInfeasible:
+            self.counters.mpc_infeasible += 1
+            self._infeasible_run += 1
+            self._pred = None
+            self._hold(t, state)
+            if self._infeasible_run >= _MAX_INFEASIBLE_IN_A_ROW:
+                self._infeasible_run = 0
+                self._clear_path()
+                self._replan_now = True
+            return
+        self._infeasible_run = 0
+        self.counters.mpc_solves += 1
+        self.solution = sol
+        self.phase = self._resume
+        self._hold_pos = None
+        self._setpoints = sol.setpoints(self.params.setpoint_rate_hz, t_from_s=t,
+                                        duration_s=self._period + 1e-9)
+        self._pred = sol.state_at(t + self._period)
+
+    def _hold(self, t: float, state: VehicleState) -> None:
+        """Hold the current position (the fallback of ``MpcInfeasible``)."""
+        if self._hold_pos is None:
+            self._hold_pos = np.asarray(state.position_enu_m, dtype=float).copy()
+            self._hold_yaw = state.euler_rad()[2]
+        if self.phase not in (Phase.TAKEOFF, Phase.LAND, Phase.DONE):
+            self.phase = Phase.HOLD
+        self._setpoints = []
+        self._pred = None
+
+    def _sample(self, t: float, state: VehicleState) -> Setpoint:
+        if self._setpoints:
+            times = [sp.time_s for sp in self._setpoints]
+            k = int(np.searchsorted(times, t + 1e-9, side="right")) - 1
+            return self._setpoints[max(k, 0)]
+        if self._hold_pos is None:
+            self._hold_pos = np.asarray(state.position_enu_m, dtype=float).copy()
+            self._hold_yaw = state.euler_rad()[2]
+        return _kinematic_setpoint(t, self._hold_pos, np.zeros(3), self._hold_yaw, 0.0,
+                                   self.config)
+
+    # ----------------------------------------------------------------------------------------
+
+    def save_map(self, path: str | Path) -> Path:
+        """Write the map in tacflight's ``.npz`` format (:func:`save_map`)."""
+        return save_map(self.map, path)
+
+
+# --------------------------------------------------------------------------------------------
+# Helpers
+# --------------------------------------------------------------------------------------------
+
+
+def _direction_of(state: VehicleState) -> np.ndarray:
+    """Direction of motion (3,): the velocity, or the heading when hovering."""
+    vel = np.asarray(state.vel_enu_m_s, dtype=float)
+    speed = float(np.linalg.norm(vel))
+    if speed > 0.3:
+        return vel / speed
+    yaw = state.euler_rad()[2]
+    return np.array([math.cos(yaw), math.sin(yaw), 0.0])
+
+
+def _chi_of_state(state: VehicleState) -> np.ndarray:
+    """χ (14,) from a measured state (jerk 0, acceleration if known)."""
+    rates = np.asarray(state.body_rates_rad_s, dtype=float)
+    yaw_rate = float((state.rotation() @ rates)[2])
+    acc = None if state.acc_enu_m_s2 is None else np.asarray(state.acc_enu_m_s2, dtype=float)
+    return chi_from_kinematics(np.asarray(state.position_enu_m, dtype=float),
+                               np.asarray(state.vel_enu_m_s, dtype=float),
+                               state.euler_rad()[2], yaw_rate, acc)
+
+
+def _kinematic_setpoint(t: float, position: np.ndarray, velocity: np.ndarray, yaw: float,
+                        yaw_rate: float, config: Config) -> Setpoint:
+    """A level, hover-thrust :class:`Setpoint` at a position with velocity feed-forward."""
+    veh = config.vehicle
+    hover = veh.mass_kg * GRAVITY_M_S2
+    return Setpoint(
+        time_s=t,
+        position_enu_m=np.asarray(position, dtype=float).copy(),
+        vel_enu_m_s=np.asarray(velocity, dtype=float).copy(),
+        acc_enu_m_s2=np.zeros(3),
+        yaw_rad=float(yaw),
+        yaw_rate_rad_s=float(yaw_rate),
+        thrust_n=hover,
+        quat_wxyz=quat_from_euler(0.0, 0.0, float(yaw)),
+        roll_rad=0.0,
+        pitch_rad=0.0,
+        body_rates_rad_s=np.array([0.0, 0.0, float(yaw_rate)]),
+        rotor_thrusts_n=np.full(4, hover / 4.0),
+    )
+
+
+def save_map(voxel_map: VoxelMap, path: str | Path) -> Path:
+    """Save a map as ``.npz``: ``format_version``, ``state`` (nx, ny, nz) uint8, ``log_odds``
+    (nx, ny, nz) float32, ``origin_m`` (3,), ``voxel_size_m``, ``bounds_min_m``,
+    ``bounds_max_m`` and the log-odds parameters. Returns the path written."""
+    path = Path(path)
+    if path.suffix != ".npz":
+        path = path.with_suffix(".npz")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    p = voxel_map.params
+    np.savez_compressed(
+        path,
+        format_version=np.int64(MAP_FORMAT_VERSION),
+        state=np.asarray(voxel_map.state),
+        log_odds=np.asarray(voxel_map.log_odds),
+        origin_m=voxel_map.grid.origin,
+        voxel_size_m=np.float64(voxel_map.voxel_size_m),
+        bounds_min_m=np.asarray(p.bounds_min_m, dtype=float),
+        bounds_max_m=np.asarray(p.bounds_max_m, dtype=float),
+        log_odds_params=np.array([p.log_odds_hit, p.log_odds_miss, p.log_odds_min,
+                                  p.log_odds_max, p.hit_offset_m]),
+    )
+    return path
+
+
+def load_map(path: str | Path) -> VoxelMap:
+    """Load a map written by :func:`save_map`. The voxel states are restored exactly; each
+    explored voxel's log-odds is set to the clamp on its side (``VoxelMap.set_state``), so
+    later frames override it as they would a long-observed voxel. Raises ``ValueError`` for
+    an unknown format version or inconsistent arrays."""
+    with np.load(Path(path)) as data:
+        version = int(data["format_version"])
+        if version != MAP_FORMAT_VERSION:
+            raise ValueError(f"{path}: map format version {version} is not supported "
+                             f"(expected {MAP_FORMAT_VERSION})")
+        hit, miss, lo, hi, offset = (float(v) for v in data["log_odds_params"])
+        params = MapParams(
+            voxel_size_m=float(data["voxel_size_m"]),
+            bounds_min_m=tuple(float(v) for v in data["bounds_min_m"]),  # type: ignore[arg-type]
+            bounds_max_m=tuple(float(v) for v in data["bounds_max_m"]),  # type: ignore[arg-type]
+            log_odds_hit=hit, log_odds_miss=miss, log_odds_min=lo, log_odds_max=hi,
+            hit_offset_m=offset,
+        )
+        state = np.asarray(data["state"])
+    vmap = VoxelMap(params)
+    if state.shape != vmap.shape:
+        raise ValueError(f"{path}: state has shape {state.shape}, the bounds give {vmap.shape}")
+    for value in (FREE, OCCUPIED):
+        ijk = np.argwhere(state == value)
+        if len(ijk):
+            vmap.set_state(ijk, value)
+    return vmap

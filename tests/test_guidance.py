@@ -1,0 +1,156 @@
+"""Guidance unit tests: phases, the fallbacks of the typed failures, return and landing."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from tacflight.guidance import Guidance, Phase, load_map, save_map
+from tacflight.mapping import OCCUPIED
+from tacflight.messages import VehicleState, quat_from_euler
+from tacflight.params import load_config
+from tacflight.planning import GoalUnreachable
+from tacflight.trajectory import MpcInfeasible
+
+BOUNDS = ((-0.2, -0.2, -0.2), (6.2, 4.2, 3.2))
+HOME = np.array([1.5, 1.5, 1.2])
+
+
+def _state(t: float, pos: np.ndarray, vel: np.ndarray | None = None,
+           yaw: float = 0.0) -> VehicleState:
+    return VehicleState(t, np.asarray(pos, dtype=float),
+                        np.zeros(3) if vel is None else np.asarray(vel, dtype=float),
+                        quat_from_euler(0.0, 0.0, yaw), np.zeros(3), np.zeros(3))
+
+
+def _guidance(**goal_source: object) -> Guidance:
+    cfg = load_config("tactical-greedy")
+    return Guidance(cfg, BOUNDS, HOME, **goal_source)  # type: ignore[arg-type]
+
+
+class _FixedGoals:
+    """A goal source returning the given goals in turn, then None (covered)."""
+
+    def __init__(self, goals: list[np.ndarray]) -> None:
+        self.goals = list(goals)
+        self.calls = 0
+
+    def select(self, voxel_map, position_m, direction, traversable):
+        self.calls += 1
+        if not self.goals:
+            return None
+        goal = np.asarray(self.goals.pop(0), dtype=float)
+
+        class _Choice:
+            goal_enu_m = goal
+            goal_voxel = voxel_map.grid.index_of(goal.reshape(1, 3))[0]
+
+        return _Choice()
+
+    def goal_detected(self, voxel_map) -> bool:
+        return False
+
+
+def _fly_to_explore(g: Guidance) -> float:
+    """Step a perfectly tracking vehicle through the take-off; returns the time."""
+    t = 0.0
+    pos = np.array([HOME[0], HOME[1], 0.1])
+    while g.phase is Phase.TAKEOFF and t < 60.0:
+        sp = g.step(t, _state(t, pos, yaw=0.0))
+        pos = np.asarray(sp.position_enu_m)
+        t += 0.02
+    return t
+
+
+def test_takeoff_climbs_scans_then_explores() -> None:
+    g = _guidance(goal_source=_FixedGoals([np.array([4.0, 2.0, 1.2])]))
+    sp = g.step(0.0, _state(0.0, [HOME[0], HOME[1], 0.1]))
+    assert g.phase is Phase.TAKEOFF
+    assert sp.vel_enu_m_s[2] > 0 and sp.position_enu_m[2] < HOME[2]
+    t = _fly_to_explore(g)
+    assert g.phase in (Phase.EXPLORE, Phase.HOLD)
+    scan = g.config.guidance.initial_scan_rad / g.config.guidance.scan_yaw_rate_rad_s
+    assert t >= scan
+    assert "explore" in g.events
+
+
+def test_mpc_infeasible_holds_at_current_position(monkeypatch: pytest.MonkeyPatch) -> None:
+    g = _guidance(goal_source=_FixedGoals([np.array([4.0, 2.0, 1.2])]))
+    t = _fly_to_explore(g)
+
+    def fail(*args: object, **kwargs: object) -> None:
+        raise MpcInfeasible("test")
+
+    monkeypatch.setattr(g.mpc, "plan", fail)
+    here = np.array([1.6, 1.4, 1.25])
+    sp = g.step(t + 0.2, _state(t + 0.2, here, vel=[0.3, 0.0, 0.0]))
+    assert g.counters.mpc_infeasible >= 1
+    assert g.phase is Phase.HOLD
+    np.testing.assert_allclose(sp.position_enu_m, here)
+    np.testing.assert_allclose(sp.vel_enu_m_s, 0.0)
+
+
+def test_goal_unreachable_selects_a_new_goal(monkeypatch: pytest.MonkeyPatch) -> None:
+    goals = _FixedGoals([np.array([4.0, 2.0, 1.2]), np.array([3.0, 3.0, 1.2])])
+    g = _guidance(goal_source=goals)
+    real_plan = g.planner.plan
+    first = {"done": False}
+
+    def plan(start, goal, **kw):
+        if not first["done"]:
+            first["done"] = True
+            raise GoalUnreachable("test")
+        return real_plan(start, goal, **kw)
+
+    monkeypatch.setattr(g.planner, "plan", plan)
+    _fly_to_explore(g)
+    assert g.counters.goal_unreachable == 1
+    assert goals.calls == 2
+    np.testing.assert_allclose(g.goal_enu_m, [3.0, 3.0, 1.2])
+    assert g.path is not None
+
+
+def test_return_and_land_after_coverage() -> None:
+    # One goal away from home, then covered: the guidance flies there, back home and lands.
+    goal = np.array([4.0, 2.6, 1.2])
+    g = _guidance(goal_source=_FixedGoals([goal]))
+    t = _fly_to_explore(g)
+    pos = np.array([HOME[0], HOME[1], HOME[2]])
+    vel = np.zeros(3)
+    floor = 0.1
+    far = 0.0
+    while g.phase is not Phase.DONE and t < 200.0:
+        sp = g.step(t, _state(t, pos, vel))
+        # A perfectly tracking vehicle standing on a floor.
+        pos = np.asarray(sp.position_enu_m, dtype=float).copy()
+        vel = np.asarray(sp.vel_enu_m_s, dtype=float).copy()
+        if pos[2] <= floor:
+            pos[2], vel[2] = floor, 0.0
+        far = max(far, float(np.linalg.norm(pos - HOME)))
+        t += 0.02
+    assert g.phase is Phase.DONE
+    assert far > 2.0  # it went to the goal
+    assert g.events["explore"] < g.events["covered"] < g.events["home"] < g.events["done"]
+    assert np.linalg.norm(pos[:2] - HOME[:2]) < g.config.guidance.home_tolerance_m + 0.05
+    assert pos[2] == pytest.approx(floor)
+
+
+def test_map_round_trip(tmp_path) -> None:
+    g = _guidance()
+    g.map.set_state(np.array([[3, 4, 5], [10, 10, 3]]), OCCUPIED)
+    written = save_map(g.map, tmp_path / "map")
+    loaded = load_map(written)
+    np.testing.assert_array_equal(loaded.state, g.map.state)
+    assert loaded.voxel_size_m == g.map.voxel_size_m
+
+
+def test_params_name_the_field() -> None:
+    from tacflight.params import GuidanceParams
+
+    with pytest.raises(ValueError, match="guidance.replan_rate_hz"):
+        GuidanceParams(replan_rate_hz=-1.0)
+    with pytest.raises(ValueError, match="guidance.max_goal_retries"):
+        GuidanceParams(max_goal_retries=0)
+    assert math.isclose(load_config("tactical-greedy").guidance.replan_rate_hz, 2.0)
