@@ -69,7 +69,7 @@ from sitl.autopilot import (
     StatusText,
 )
 from sitl.tracker import AttitudeSetpoint, TrajectorySetpoint
-from tacflight.messages import VehicleState, quat_to_euler, quat_to_matrix
+from tacflight.messages import VehicleState, quat_multiply, quat_to_euler, quat_to_matrix
 
 log = logging.getLogger(__name__)
 
@@ -84,15 +84,6 @@ _Q_FLU_FRD = np.array([0.0, 1.0, 0.0, 0.0])
 """Rotation between FLU and FRD body axes (its own inverse): 180° about x."""
 EARTH_RADIUS_M = 6371000.0
 """Radius of the flat-earth projection [m] (PX4's CONSTANTS_RADIUS_OF_EARTH)."""
-
-
-def _qmul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    aw, ax, ay, az = a
-    bw, bx, by, bz = b
-    return np.array([aw * bw - ax * bx - ay * by - az * bz,
-                     aw * bx + ax * bw + ay * bz - az * by,
-                     aw * by - ax * bz + ay * bw + az * bx,
-                     aw * bz + ax * by - ay * bx + az * bw])
 
 
 def enu_to_ned(v: np.ndarray | Iterable[float]) -> np.ndarray:
@@ -130,7 +121,7 @@ def yaw_ned_to_enu(yaw_ned_rad: float) -> float:
 
 def quat_enu_flu_to_ned_frd(q_wxyz: np.ndarray) -> np.ndarray:
     """Attitude quaternion (4,) body FRD -> NED of one body FLU -> ENU (w >= 0)."""
-    q = _qmul(_qmul(_Q_ENU_NED, np.asarray(q_wxyz, dtype=float)), _Q_FLU_FRD)
+    q = quat_multiply(quat_multiply(_Q_ENU_NED, np.asarray(q_wxyz, dtype=float)), _Q_FLU_FRD)
     return -q if q[0] < 0.0 else q
 
 

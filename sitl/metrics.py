@@ -63,7 +63,7 @@ def heading_reversals(track_m: np.ndarray, spacing_m: float = 0.25, window_m: fl
     The xy track is resampled every ``spacing_m`` of arc length; at each sample the direction
     over the last ``window_m`` is compared with the direction over the next ``window_m``; a
     reversal is a maximal run of samples where they differ by more than ``angle_deg`` (the
-    measure of ``tests/exploration/kinematic_explorer.py``).
+    measure the greedy/systematic test of the exploration issue uses).
     """
     xy = np.asarray(track_m, dtype=float).reshape(-1, 3)[:, :2]
     if len(xy) < 2:

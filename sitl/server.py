@@ -55,7 +55,7 @@ from sitl.quadrotor import Quadrotor, QuadrotorSimParams
 from sitl.tracker import Idle, SetpointTracker, TrackerCommand, TrackerGains, TrajectorySetpoint
 from sitl.world import DEFAULT_WORLD, World, load_world
 from tacflight import wire
-from tacflight.messages import Pose, VehicleState, quat_to_euler
+from tacflight.messages import Pose, VehicleState, quat_multiply, quat_to_euler
 from tacflight.params import CameraParams, VehicleParams, check_positive
 
 log = logging.getLogger(__name__)
@@ -68,15 +68,6 @@ MIN_TICK_S = 0.002
 
 DEFAULT_ZENOH_ENDPOINT = "tcp/127.0.0.1:7447"
 """Where the SITL's zenoh peer listens by default (zenoh's port, loopback only)."""
-
-
-def _qmul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    aw, ax, ay, az = a
-    bw, bx, by, bz = b
-    return np.array([aw * bw - ax * bx - ay * by - az * bz,
-                     aw * bx + ax * bw + ay * bz - az * by,
-                     aw * by - ax * bz + ay * bw + az * bx,
-                     aw * bz + ax * by - ay * bx + az * bw])
 
 
 @dataclass(frozen=True)
@@ -435,7 +426,7 @@ class SitlServer:
         s = self.quad.state if state is None else state
         rot = s.rotation()
         position = np.asarray(s.position_enu_m) + rot @ self._cam_t
-        q = _qmul(np.asarray(s.quat_wxyz, dtype=float), self._cam_q)
+        q = quat_multiply(np.asarray(s.quat_wxyz, dtype=float), self._cam_q)
         return Pose(position, q / np.linalg.norm(q))
 
     def render_frame(self) -> bytes:

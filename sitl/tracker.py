@@ -55,7 +55,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from tacflight.messages import Setpoint, VehicleState, quat_to_matrix
+from tacflight.messages import Setpoint, VehicleState, quat_multiply, quat_to_matrix
 from tacflight.params import VehicleParams, check_nonnegative, check_positive, check_range
 from tacflight.trajectory.flatness import GRAVITY_M_S2, mixer_matrix
 
@@ -334,15 +334,6 @@ class TrackerStatus:
 # --------------------------------------------------------------------------------------------
 # Small quaternion and vector helpers ([w, x, y, z], Hamilton product)
 # --------------------------------------------------------------------------------------------
-
-
-def _qmul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    aw, ax, ay, az = a
-    bw, bx, by, bz = b
-    return np.array([aw * bw - ax * bx - ay * by - az * bz,
-                     aw * bx + ax * bw + ay * bz - az * by,
-                     aw * by - ax * bz + ay * bw + az * bx,
-                     aw * bz + ax * by - ay * bx + az * bw])
 
 
 def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -675,14 +666,14 @@ class SetpointTracker:
         if abs(qd_red[1]) > 1.0 - 1e-5 or abs(qd_red[2]) > 1.0 - 1e-5:
             qd_red = q_sp
         else:
-            qd_red = _qmul(qd_red, q)
-        q_mix = _qcanonical(_qmul(_qconj(qd_red), q_sp))
+            qd_red = quat_multiply(qd_red, q)
+        q_mix = _qcanonical(quat_multiply(_qconj(qd_red), q_sp))
         w = self.gains.yaw_weight
         qw = min(max(q_mix[0], -1.0), 1.0)
         qz = min(max(q_mix[3], -1.0), 1.0)
-        qd = _qmul(qd_red, np.array([math.cos(w * math.acos(qw)), 0.0, 0.0,
+        qd = quat_multiply(qd_red, np.array([math.cos(w * math.acos(qw)), 0.0, 0.0,
                                      math.sin(w * math.asin(qz))]))
-        qe = _qcanonical(_qmul(_qconj(q), qd))
+        qe = _qcanonical(quat_multiply(_qconj(q), qd))
         rates_sp = 2.0 * qe[1:] * self._att_p
         if math.isfinite(yaw_rate_ff):
             rates_sp += quat_to_matrix(q)[2, :] * yaw_rate_ff  # world z in body axes

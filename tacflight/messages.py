@@ -29,6 +29,17 @@ def quat_to_matrix(quat_wxyz: np.ndarray) -> np.ndarray:
     )
 
 
+def quat_multiply(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Hamilton product ``a ⊗ b`` of quaternions ``[w, x, y, z]`` (shape (4,)): the rotation
+    ``b`` followed by ``a``."""
+    aw, ax, ay, az = a
+    bw, bx, by, bz = b
+    return np.array([aw * bw - ax * bx - ay * by - az * bz,
+                     aw * bx + ax * bw + ay * bz - az * by,
+                     aw * by - ax * bz + ay * bw + az * bx,
+                     aw * bz + ax * by - ay * bx + az * bw])
+
+
 def quat_from_euler(roll_rad: float, pitch_rad: float, yaw_rad: float) -> np.ndarray:
     """Unit quaternion ``[w, x, y, z]`` of the 3-2-1 (yaw, pitch, roll) Tait-Bryan angles [rad]."""
     cr, sr = np.cos(roll_rad / 2), np.sin(roll_rad / 2)

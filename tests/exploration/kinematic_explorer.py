@@ -42,33 +42,6 @@ class ExplorationRun:
         return float(np.sum(np.linalg.norm(np.diff(self.track_m, axis=0), axis=1)))
 
 
-def heading_reversals(
-    track_m: np.ndarray, spacing_m: float = 0.25, window_m: float = 1.0, angle_deg: float = 135.0
-) -> int:
-    """Number of reversals of the horizontal direction of travel along a track (K, 3) [m].
-
-    The xy track is resampled every ``spacing_m`` of arc length; at each sample the direction
-    over the last ``window_m`` is compared with the direction over the next ``window_m``; a
-    reversal is a maximal run of samples where they differ by more than ``angle_deg``.
-    """
-    xy = np.asarray(track_m, dtype=float)[:, :2]
-    seg = np.linalg.norm(np.diff(xy, axis=0), axis=1)
-    s = np.concatenate([[0.0], np.cumsum(seg)])
-    if s[-1] < 2 * window_m:
-        return 0
-    grid = np.arange(0.0, s[-1], spacing_m)
-    pts = np.stack([np.interp(grid, s, xy[:, 0]), np.interp(grid, s, xy[:, 1])], axis=-1)
-    k = max(1, round(window_m / spacing_m))
-    before = pts[k:-k] - pts[: -2 * k]
-    after = pts[2 * k :] - pts[k:-k]
-    nb = np.linalg.norm(before, axis=1)
-    na = np.linalg.norm(after, axis=1)
-    ok = (nb > 0.5 * window_m) & (na > 0.5 * window_m)
-    cos = np.einsum("ij,ij->i", before, after) / np.maximum(nb * na, 1e-12)
-    flag = ok & (cos < math.cos(math.radians(angle_deg)))
-    return int(np.count_nonzero(flag[1:] & ~flag[:-1]) + int(flag[0])) if flag.size else 0
-
-
 def explore(
     world: World,
     exploration: ExplorationParams,

@@ -18,10 +18,11 @@ import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
+from sitl.metrics import heading_reversals
 from sitl.world import load_world
 from tacflight.params import load_config
 
-from .kinematic_explorer import explore, heading_reversals
+from .kinematic_explorer import explore
 
 
 def retrace_fraction(
