@@ -22,19 +22,19 @@ from typing import Any, TypeVar
 
 import pytest
 
-from sitl.autopilot import FlightMode as SitlMode
-from sitl.autopilot import MavState
-from tests.sitl.test_mavlink_sitl import MavClient
-
-mavsdk_asyncio = pytest.importorskip("mavsdk.asyncio")
-from mavsdk.asyncio import ComponentType, Configuration, Mavsdk  # noqa: E402
-from mavsdk.asyncio.plugins.action import ActionAsync  # noqa: E402
-from mavsdk.asyncio.plugins.offboard import (  # noqa: E402
+# mavsdk is in the test extra: a missing one is an error, not a skip.
+from mavsdk.asyncio import ComponentType, Configuration, Mavsdk
+from mavsdk.asyncio.plugins.action import ActionAsync
+from mavsdk.asyncio.plugins.offboard import (
     OffboardAsync,
     PositionNedYaw,
     VelocityNedYaw,
 )
-from mavsdk.asyncio.plugins.telemetry import FlightMode, LandedState, TelemetryAsync  # noqa: E402
+from mavsdk.asyncio.plugins.telemetry import FlightMode, LandedState, TelemetryAsync
+
+from sitl.autopilot import FlightMode as SitlMode
+from sitl.autopilot import MavState
+from tests.sitl.test_mavlink_sitl import MavClient
 
 REPO = Path(__file__).resolve().parents[2]
 SPEEDUP = 3.0
