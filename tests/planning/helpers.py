@@ -6,6 +6,7 @@ import itertools
 import math
 
 import numpy as np
+from hypothesis import strategies as st
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import dijkstra
 
@@ -74,3 +75,20 @@ def oracle_costs(vm: VoxelMap, p: PlanningParams, start_ijk) -> np.ndarray:
 def free_voxels(vm: VoxelMap, p: PlanningParams) -> np.ndarray:
     """(K, 3) voxels that are traversable."""
     return np.argwhere(vm.distance_grid() >= p.clearance_m + 0.5 * vm.voxel_size_m)
+
+
+def planning_params(
+    mu6: tuple[float, float], width: tuple[float, float], mu8: tuple[float, float],
+    radius: tuple[float, float],
+) -> st.SearchStrategy[PlanningParams]:
+    """PlanningParams with μ6, the band width μ7 - μ6, μ8 and the vehicle radius drawn from the
+    given (low, high) ranges."""
+    return st.builds(
+        lambda a, w, m, r: PlanningParams(
+            shelter_min_m=a, shelter_max_m=a + w, shelter_cost_min=m, vehicle_radius_m=r
+        ),
+        st.floats(*mu6),
+        st.floats(*width),
+        st.floats(*mu8),
+        st.floats(*radius),
+    )

@@ -13,20 +13,9 @@ from tacflight.params import PlanningParams
 from tacflight.planning import VoxelGraph, heuristic, node_weights, weighing
 from tacflight.planning.cost import blocking_distance_m, weighing_scalar
 
-from .helpers import VOXEL, kappa_reference, oracle_costs, random_map
+from .helpers import VOXEL, kappa_reference, oracle_costs, planning_params, random_map
 
-params_strategy = st.builds(
-    lambda mu6, width, mu8, radius: PlanningParams(
-        shelter_min_m=mu6,
-        shelter_max_m=mu6 + width,
-        shelter_cost_min=mu8,
-        vehicle_radius_m=radius,
-    ),
-    mu6=st.floats(0.05, 2.0),
-    width=st.floats(0.05, 3.0),
-    mu8=st.floats(0.0, 0.99),
-    radius=st.floats(0.05, 0.3),
-)
+params_strategy = planning_params((0.05, 2.0), (0.05, 3.0), (0.0, 0.99), (0.05, 0.3))
 
 
 @settings(max_examples=60)

@@ -21,22 +21,11 @@ from tacflight.planning import (
     astar_plan,
 )
 
-from .helpers import VOXEL, empty_map, free_voxels, oracle_costs, random_map
+from .helpers import VOXEL, empty_map, free_voxels, oracle_costs, planning_params, random_map
 
 REL = 1e-9
 
-params_strategy = st.builds(
-    lambda mu6, width, mu8, radius: PlanningParams(
-        shelter_min_m=mu6,
-        shelter_max_m=mu6 + width,
-        shelter_cost_min=mu8,
-        vehicle_radius_m=radius,
-    ),
-    mu6=st.floats(0.1, 1.0),
-    width=st.floats(0.2, 2.0),
-    mu8=st.floats(0.05, 0.99),
-    radius=st.floats(0.05, 0.2),
-)
+params_strategy = planning_params((0.1, 1.0), (0.2, 2.0), (0.05, 0.99), (0.05, 0.2))
 
 
 def centre(vm, ijk) -> np.ndarray:
