@@ -2,14 +2,14 @@
 
 Everything MAVLink-specific lives here; :mod:`sitl.autopilot` sees ENU, FLU and typed inputs.
 
-* **Frames** (the only place they are converted): MAVLink's local frame is NED (x north, y
-  east, z down) with its origin at the vehicle's resting position at boot (as PX4's EKF
-  origin); the body frame is FRD. The simulator is ENU z up, body FLU. NED ``(n, e, d) =
-  (y, x, -z)`` of an ENU vector, yaw_NED = π/2 - yaw_ENU, body rates FRD = (p, -q, -r) of FLU,
-  and attitude quaternions ``q_NED_FRD = q_T ⊗ q_ENU_FLU ⊗ q_F`` with q_T the 180° rotation
-  about (1, 1, 0)/√2 (ENU <-> NED) and q_F the 180° rotation about x (FLU <-> FRD).
-  Geodetic positions use a flat-earth projection about a fixed home (PX4 SITL's default,
-  47.397742 N, 8.545594 E, 488 m AMSL).
+* **Frames** (converted only here, with :mod:`tacflight.service.frames`): MAVLink's local
+  frame is NED (x north, y east, z down) with its origin at the vehicle's resting position at
+  boot (as PX4's EKF origin); the body frame is FRD. The simulator is ENU z up, body FLU. NED
+  ``(n, e, d) = (y, x, -z)`` of an ENU vector, yaw_NED = π/2 - yaw_ENU, body rates FRD =
+  (p, -q, -r) of FLU, and attitude quaternions ``q_NED_FRD = q_T ⊗ q_ENU_FLU ⊗ q_F`` with q_T
+  the 180° rotation about (1, 1, 0)/√2 (ENU <-> NED) and q_F the 180° rotation about x
+  (FLU <-> FRD). Geodetic positions use a flat-earth projection about a fixed home (PX4 SITL's
+  default, 47.397742 N, 8.545594 E, 488 m AMSL).
 * **Transport**: one :class:`MavlinkLink` (an asyncio datagram protocol) per UDP socket. Each
   datagram is parsed with pymavlink's ``parse_buffer`` (``robust_parsing``) and the parser is
   reset after it, so a truncated packet cannot swallow the next datagram. Messages go out
@@ -18,12 +18,13 @@ Everything MAVLink-specific lives here; :mod:`sitl.autopilot` sees ENU, FLU and 
   valid packet came from (forgotten after :data:`PEER_TIMEOUT_S` of silence) get the
   telemetry streams; answers go to the address that asked, addressed (target_system /
   target_component) to the sender.
-* **Signing** (:class:`SignatureVerifier`): with a key, only signed packets whose signature
-  verifies are acted on (HEARTBEAT, RADIO_STATUS, ADSB_VEHICLE and COLLISION may come
-  unsigned, as in PX4), and only if their timestamp increases per (link id, system,
-  component). The signature is checked before the timestamp is stored, so a forged packet
-  with a future timestamp cannot lock the real sender out (pymavlink 2.4.50's own check stores
-  it first). Outgoing packets are signed with a timestamp that follows the wall clock.
+* **Signing** (:class:`SignatureVerifier`, from :mod:`tacflight.service.signing`): with a
+  key, only signed packets whose signature verifies are acted on (HEARTBEAT, RADIO_STATUS,
+  ADSB_VEHICLE and COLLISION may come unsigned, as in PX4), and only if their timestamp
+  increases per (link id, system, component). The signature is checked before the timestamp
+  is stored, so a forged packet with a future timestamp cannot lock the real sender out
+  (pymavlink 2.4.50's own check stores it first). Outgoing packets are signed with a
+  timestamp that follows the wall clock.
 * **Streams**: PX4's default sets and rates ("onboard" for the offboard API link, "normal" for
   a ground station), in sim time, changeable per link with SET_MESSAGE_INTERVAL.
 
@@ -43,7 +44,6 @@ URL syntax of a link (``--mavlink``)::
 from __future__ import annotations
 
 import asyncio
-import hashlib
 import logging
 import math
 import struct
@@ -69,71 +69,32 @@ from sitl.autopilot import (
     StatusText,
 )
 from sitl.tracker import AttitudeSetpoint, TrajectorySetpoint
-from tacflight.messages import VehicleState, quat_multiply, quat_to_euler, quat_to_matrix
+from tacflight.messages import VehicleState, quat_to_euler, quat_to_matrix
+from tacflight.service.frames import enu_to_ned as enu_to_ned
+from tacflight.service.frames import ned_to_enu as ned_to_enu
+from tacflight.service.frames import quat_enu_flu_to_ned_frd as quat_enu_flu_to_ned_frd
+from tacflight.service.frames import quat_ned_frd_to_enu_flu as quat_ned_frd_to_enu_flu
+from tacflight.service.frames import rates_flu_to_frd as rates_flu_to_frd
+from tacflight.service.frames import wrap_pi as wrap_pi
+from tacflight.service.frames import yaw_enu_to_ned as yaw_enu_to_ned
+from tacflight.service.frames import yaw_ned_to_enu as yaw_ned_to_enu
+from tacflight.service.signing import NEW_STREAM_MAX_LAG as NEW_STREAM_MAX_LAG
+from tacflight.service.signing import SIGNATURE_LEN as SIGNATURE_LEN
+from tacflight.service.signing import SIGNING_EPOCH_UNIX_S as SIGNING_EPOCH_UNIX_S
+from tacflight.service.signing import UNSIGNED_ALLOWED_IDS as UNSIGNED_ALLOWED_IDS
+from tacflight.service.signing import SignatureVerifier as SignatureVerifier
+from tacflight.service.signing import SigningStats as SigningStats
+from tacflight.service.signing import parse_signing_key as parse_signing_key
+from tacflight.service.signing import signing_timestamp_now as signing_timestamp_now
 
 log = logging.getLogger(__name__)
 
 # --------------------------------------------------------------------------------------------
-# Frames
+# Frames (the conversions live in tacflight.service.frames, shared with the onboard link)
 # --------------------------------------------------------------------------------------------
 
-_S = math.sqrt(0.5)
-_Q_ENU_NED = np.array([0.0, _S, _S, 0.0])
-"""Rotation between ENU and NED coordinates (its own inverse): 180° about (1, 1, 0)/√2."""
-_Q_FLU_FRD = np.array([0.0, 1.0, 0.0, 0.0])
-"""Rotation between FLU and FRD body axes (its own inverse): 180° about x."""
 EARTH_RADIUS_M = 6371000.0
 """Radius of the flat-earth projection [m] (PX4's CONSTANTS_RADIUS_OF_EARTH)."""
-
-
-def enu_to_ned(v: np.ndarray | Iterable[float]) -> np.ndarray:
-    """NED coordinates (3,) of an ENU vector (3,): (n, e, d) = (y, x, -z)."""
-    x, y, z = (float(c) for c in v)
-    return np.array([y, x, -z])
-
-
-def ned_to_enu(v: np.ndarray | Iterable[float]) -> np.ndarray:
-    """ENU coordinates (3,) of a NED vector (3,): (x, y, z) = (e, n, -d)."""
-    n, e, d = (float(c) for c in v)
-    return np.array([e, n, -d])
-
-
-def wrap_pi(angle_rad: float) -> float:
-    """``angle_rad`` wrapped into (-π, π]."""
-    a = math.fmod(angle_rad + math.pi, 2.0 * math.pi)
-    if a <= 0.0:
-        a += 2.0 * math.pi
-    return a - math.pi
-
-
-def yaw_enu_to_ned(yaw_enu_rad: float) -> float:
-    """NED heading (0 north, clockwise) of an ENU yaw (0 east, counter-clockwise), in
-    (-π, π] [rad]."""
-    return wrap_pi(math.pi / 2.0 - yaw_enu_rad)
-
-
-def yaw_ned_to_enu(yaw_ned_rad: float) -> float:
-    """ENU yaw of a NED heading, in (-π, π] [rad] (NaN stays NaN)."""
-    if not math.isfinite(yaw_ned_rad):
-        return yaw_ned_rad
-    return wrap_pi(math.pi / 2.0 - yaw_ned_rad)
-
-
-def quat_enu_flu_to_ned_frd(q_wxyz: np.ndarray) -> np.ndarray:
-    """Attitude quaternion (4,) body FRD -> NED of one body FLU -> ENU (w >= 0)."""
-    q = quat_multiply(quat_multiply(_Q_ENU_NED, np.asarray(q_wxyz, dtype=float)), _Q_FLU_FRD)
-    return -q if q[0] < 0.0 else q
-
-
-def quat_ned_frd_to_enu_flu(q_wxyz: np.ndarray) -> np.ndarray:
-    """Attitude quaternion (4,) body FLU -> ENU of one body FRD -> NED (w >= 0)."""
-    return quat_enu_flu_to_ned_frd(q_wxyz)  # both rotations are their own inverses
-
-
-def rates_flu_to_frd(w: np.ndarray | Iterable[float]) -> np.ndarray:
-    """Body rates (3,) FRD of body rates FLU [rad/s] (and back: the map is an involution)."""
-    p, q, r = (float(c) for c in w)
-    return np.array([p, -q, -r])
 
 
 @dataclass(frozen=True)
@@ -194,120 +155,6 @@ class GeoFrame:
     def world_z_of_amsl(self, alt_amsl_m: float) -> float:
         """World ENU z [m] of an altitude AMSL [m]."""
         return float(self.origin_enu_m[2]) + (alt_amsl_m - self.alt_amsl_m)
-
-
-# --------------------------------------------------------------------------------------------
-# Signing
-# --------------------------------------------------------------------------------------------
-
-SIGNATURE_LEN = 13
-"""Bytes a MAVLink 2 signature appends: link id (1), timestamp (6), signature (6)."""
-
-SIGNING_EPOCH_UNIX_S = 1420070400
-"""The MAVLink signing epoch, 2015-01-01T00:00:00Z [s since the Unix epoch]."""
-
-UNSIGNED_ALLOWED_IDS = frozenset({0, 109, 246, 247})
-"""Messages accepted unsigned when signing is on (PX4): HEARTBEAT, RADIO_STATUS,
-ADSB_VEHICLE, COLLISION."""
-
-NEW_STREAM_MAX_LAG = 60 * 100_000
-"""A new signing stream may start at most one minute (in 10 µs units) behind our clock."""
-
-
-def signing_timestamp_now(unix_time_s: float | None = None) -> int:
-    """The MAVLink signing timestamp of ``unix_time_s`` (default: now): 10 µs units since
-    2015-01-01."""
-    now = time.time() if unix_time_s is None else unix_time_s
-    return max(0, int((now - SIGNING_EPOCH_UNIX_S) * 100_000))
-
-
-def parse_signing_key(text: str) -> bytes:
-    """The 32-byte key from 64 hexadecimal digits; ``ValueError`` otherwise."""
-    cleaned = text.strip().lower().removeprefix("0x")
-    try:
-        key = bytes.fromhex(cleaned)
-    except ValueError:
-        raise ValueError("signing key must be 64 hexadecimal digits (32 bytes)") from None
-    if len(key) != 32:
-        raise ValueError(f"signing key must be 32 bytes (64 hex digits), got {len(key)} bytes")
-    return key
-
-
-@dataclass
-class SigningStats:
-    """Counters of :class:`SignatureVerifier` (every rejected packet is counted, never
-    acted on)."""
-
-    accepted_signed: int = 0
-    accepted_unsigned: int = 0
-    rejected_unsigned: int = 0
-    rejected_bad_signature: int = 0
-    rejected_replay: int = 0
-    rejected_stale_stream: int = 0
-
-    @property
-    def rejected(self) -> int:
-        """All rejected packets."""
-        return (self.rejected_unsigned + self.rejected_bad_signature + self.rejected_replay
-                + self.rejected_stale_stream)
-
-
-class SignatureVerifier:
-    """MAVLink 2 signature and replay check, signature first.
-
-    ``key``: the 32-byte secret. ``clock``: the signing timestamp now (10 µs units since
-    2015-01-01; default from the wall clock). One verifier serves every link, so the
-    timestamp table is shared: a packet captured on one link cannot be replayed on another.
-    """
-
-    def __init__(self, key: bytes, clock: Callable[[], int] = signing_timestamp_now) -> None:
-        if len(key) != 32:
-            raise ValueError(f"signing key must be 32 bytes, got {len(key)}")
-        self._key = bytes(key)
-        self._clock = clock
-        self._streams: dict[tuple[int, int, int], int] = {}
-        self.stats = SigningStats()
-
-    @property
-    def key(self) -> bytes:
-        """The secret key."""
-        return self._key
-
-    def signature_ok(self, packet: bytes | bytearray) -> bool:
-        """Whether a signed MAVLink 2 packet's signature is the key's (no timestamp check)."""
-        if len(packet) < 12 + SIGNATURE_LEN:
-            return False
-        digest = hashlib.sha256(self._key + bytes(packet[:-6])).digest()[:6]
-        return digest == bytes(packet[-6:])
-
-    def check(self, packet: bytes | bytearray, msg_id: int) -> bool:
-        """Whether to act on ``packet`` (the raw bytes of one parsed message with id
-        ``msg_id``): signed with the key and newer than the last packet of its stream, or an
-        id allowed unsigned. Updates the stream's timestamp only for a verified signature."""
-        signed = len(packet) > 2 and packet[0] == 0xFD and bool(packet[2] & 0x01)
-        if not signed:
-            if msg_id in UNSIGNED_ALLOWED_IDS:
-                self.stats.accepted_unsigned += 1
-                return True
-            self.stats.rejected_unsigned += 1
-            return False
-        if not self.signature_ok(packet):
-            self.stats.rejected_bad_signature += 1
-            return False
-        link_id = packet[-13]
-        timestamp = int.from_bytes(packet[-12:-6], "little")
-        stream = (link_id, packet[5], packet[6])
-        last = self._streams.get(stream)
-        if last is not None:
-            if timestamp <= last:
-                self.stats.rejected_replay += 1
-                return False
-        elif timestamp + NEW_STREAM_MAX_LAG < self._clock():
-            self.stats.rejected_stale_stream += 1
-            return False
-        self._streams[stream] = timestamp
-        self.stats.accepted_signed += 1
-        return True
 
 
 # --------------------------------------------------------------------------------------------

@@ -1,0 +1,1 @@
+"""The onboard flight service: asyncio daemon, MAVLink, depth ingest, telemetry, persistence."""
