@@ -187,6 +187,7 @@ class Guidance:
         self._hold_yaw = 0.0
         self._takeoff: dict[str, float] = {}
         self._land: dict[str, float] = {}
+        self._pending_phase: Phase | None = None
 
     # ----------------------------------------------------------------------------------------
     # Inputs
@@ -212,6 +213,59 @@ class Guidance:
                     and bool(np.any(np.isin(added, self._near_path)))):
                 self._replan_now = True
 
+    def restore(self, state_grid: np.ndarray, phase: Phase,
+                events: dict[str, float] | None = None) -> None:
+        """Resume a mission from a checkpoint: the voxel states ``state_grid`` (nx, ny, nz)
+        uint8 (UNKNOWN / FREE / OCCUPIED, the map's shape) and the ``phase`` it was in.
+
+        Explored voxels get the clamped log-odds on their side (as :func:`load_map`); the
+        planner sees the whole map at the next replanning tick. A mission that was taking
+        off or holding resumes exploring (the vehicle is in the air), one that was returning
+        returns, one that was landing lands. Raises ``ValueError`` for a grid of the wrong
+        shape or values.
+        """
+        grid = np.asarray(state_grid)
+        if grid.shape != self.map.shape:
+            raise ValueError(f"checkpoint map has shape {grid.shape}, this map is "
+                             f"{self.map.shape}")
+        if grid.size and int(grid.max()) > OCCUPIED:
+            raise ValueError("checkpoint map holds voxel states other than 0, 1, 2")
+        changed = []
+        for value in (FREE, OCCUPIED):
+            ijk = np.argwhere(grid == value)
+            if len(ijk):
+                update = self.map.set_state(ijk, value)
+                changed.append(np.concatenate([update.occupied_added,
+                                               update.occupied_removed]))
+        if changed:
+            self._pending_o.append(np.concatenate(changed))
+        if events:
+            self.events.update({k: float(v) for k, v in events.items()})
+        if phase in (Phase.TAKEOFF, Phase.HOLD):
+            phase = Phase.EXPLORE
+        self._pending_phase = phase
+        self.phase = phase if phase in (Phase.LAND, Phase.DONE) else Phase.HOLD
+
+    def return_home(self) -> None:
+        """Stop exploring and return to the home point (then land), from the next
+        :meth:`step` (a ground-station "return" command)."""
+        if self.phase not in (Phase.RETURN, Phase.LAND, Phase.DONE):
+            self._pending_phase = Phase.RETURN
+
+    def resume_from_hold(self) -> None:
+        """Continue after the caller held the vehicle elsewhere (a failsafe, a pause): from
+        the next :meth:`step`, plan afresh from the measured state (the old path's clock and
+        the MPC's prediction no longer apply). Take-off and landing simply continue."""
+        if self.phase in (Phase.TAKEOFF, Phase.LAND, Phase.DONE) or self._pending_phase:
+            return
+        self._pending_phase = self._resume
+
+    def planned_setpoints(self) -> list[Setpoint]:
+        """The setpoints of the current MPC solution from the last :meth:`step` on (time
+        ordered; empty while holding or taking off): what a caller streams, by time, while
+        the next step is being computed."""
+        return list(self._setpoints)
+
     # ----------------------------------------------------------------------------------------
     # The loop
     # ----------------------------------------------------------------------------------------
@@ -224,6 +278,14 @@ class Guidance:
         """
         t = float(t_s)
         pos = np.asarray(state.position_enu_m, dtype=float)
+        if self._pending_phase is not None:
+            phase, self._pending_phase = self._pending_phase, None
+            if phase in (Phase.LAND, Phase.DONE):
+                self.phase = phase
+            else:
+                if "explore" not in self.events:
+                    self.events["explore"] = t
+                self._start_phase(phase, t, state)
         if self.phase is Phase.TAKEOFF:
             return self._takeoff_step(t, state)
         if self.phase is Phase.LAND:

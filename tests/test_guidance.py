@@ -154,3 +154,44 @@ def test_params_name_the_field() -> None:
     with pytest.raises(ValueError, match="guidance.max_goal_retries"):
         GuidanceParams(max_goal_retries=0)
     assert math.isclose(load_config("tactical-greedy").guidance.replan_rate_hz, 2.0)
+
+
+def test_restore_from_a_checkpoint_resumes_exploring_with_the_map() -> None:
+    # A first guidance maps an obstacle; a second one, restored from its voxel states in the
+    # air, has the same map, skips the take-off and explores from where the vehicle is.
+    first = _guidance()
+    first.map.set_state(np.array([[5, 19, 6], [6, 19, 6]]), OCCUPIED)
+    first.map.set_state(np.array([[8, 8, 6], [9, 8, 6]]), 1)
+    second = _guidance(goal_source=_FixedGoals([np.array([4.0, 2.0, 1.2])]))
+    second.restore(first.map.state, Phase.EXPLORE, {"takeoff": 3.0, "explore": 12.0})
+    np.testing.assert_array_equal(second.map.state, first.map.state)
+    here = np.array([2.0, 2.0, 1.2])
+    sp = second.step(50.0, _state(50.0, here))
+    assert second.phase in (Phase.EXPLORE, Phase.HOLD)
+    assert second.events["takeoff"] == 3.0
+    assert second.path is not None  # it planned to the goal from where it is
+    np.testing.assert_allclose(second.path.points_enu_m[0], here, atol=0.3)
+    assert np.linalg.norm(np.asarray(sp.position_enu_m) - here) < 0.5
+    with pytest.raises(ValueError, match="shape"):
+        second.restore(np.zeros((3, 3, 3), np.uint8), Phase.EXPLORE)
+
+
+def test_return_home_command_returns_then_lands() -> None:
+    g = _guidance(goal_source=_FixedGoals([np.array([4.0, 2.6, 1.2])]))
+    t = _fly_to_explore(g)
+    g.return_home()
+    pos = HOME.copy()
+    g.step(t, _state(t, pos))
+    assert g.phase is Phase.LAND  # already home: landing starts at once
+    assert "covered" not in g.events
+
+
+def test_resume_from_hold_replans_from_the_measured_state() -> None:
+    g = _guidance(goal_source=_FixedGoals([np.array([4.0, 2.0, 1.2]), np.array([3., 3., 1.2])]))
+    t = _fly_to_explore(g)
+    paths = g.counters.paths
+    elsewhere = np.array([2.5, 1.0, 1.1])
+    g.resume_from_hold()
+    g.step(t + 5.0, _state(t + 5.0, elsewhere))
+    assert g.counters.paths > paths
+    np.testing.assert_allclose(g.path.points_enu_m[0], elsewhere, atol=0.3)
