@@ -11,10 +11,12 @@ from __future__ import annotations
 import argparse
 import asyncio
 import contextlib
+import json
 import logging
 import signal
 import sys
 from collections.abc import Sequence
+from pathlib import Path
 from typing import Any
 
 from sitl.mavlink_io import DEFAULT_LINKS, LinkConfig, parse_signing_key
@@ -59,6 +61,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--home", metavar="LAT,LON,ALT", default=None,
                         help="geodetic position of the boot pose (default PX4's 47.397742,"
                              "8.545594,488)")
+    parser.add_argument("--record", metavar="PATH", default=None,
+                        help="on exit, write the ground truth of the run (true track, "
+                             "collisions, landed) as JSON to PATH")
     parser.add_argument("--log-level", default="INFO",
                         choices=["DEBUG", "INFO", "WARNING", "ERROR"])
     return parser
@@ -104,7 +109,7 @@ def config_from_args(args: argparse.Namespace) -> SitlConfig:
                       system_id=args.sysid, params=tuple(params), **extra)
 
 
-async def _serve(config: SitlConfig) -> None:
+async def _serve(config: SitlConfig, record: str | None = None) -> None:
     stop = asyncio.Event()
     loop = asyncio.get_running_loop()
     for sig in (signal.SIGINT, signal.SIGTERM):
@@ -116,6 +121,8 @@ async def _serve(config: SitlConfig) -> None:
         await stop.wait()
     finally:
         await server.stop()
+        if record:
+            Path(record).write_text(json.dumps(server.record()) + "\n")
         s = server.stats
         log.info("SITL stopped after %.1f s sim / %.1f s wall (real-time factor %.2f, %d "
                  "slips), %d depth frames", s.sim_time_s, s.wall_time_s, s.real_time_factor,
@@ -134,7 +141,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"tacflight-sitl: error: {exc}", file=sys.stderr)
         return 2
     try:
-        asyncio.run(_serve(config))
+        asyncio.run(_serve(config, args.record))
     except OSError as exc:
         print(f"tacflight-sitl: error: {exc}", file=sys.stderr)
         return 1

@@ -66,6 +66,9 @@ MAX_STEPS_PER_TICK = 40
 MIN_TICK_S = 0.002
 """Shortest wall-clock sleep between ticks [s]."""
 
+RECORD_RATE_HZ = 10.0
+"""Rate [Hz, sim time] of the ground-truth track kept for :meth:`SitlServer.record`."""
+
 DEFAULT_ZENOH_ENDPOINT = "tcp/127.0.0.1:7447"
 """Where the SITL's zenoh peer listens by default (zenoh's port, loopback only)."""
 
@@ -243,6 +246,11 @@ class SitlServer:
         self._frame_seq = 0
         self._cam_t = np.asarray(config.camera_translation_m, dtype=float)
         self._cam_q = np.asarray(config.camera_quat_wxyz, dtype=float)
+        self._record_every = max(1, round(config.controller_rate_hz / RECORD_RATE_HZ))
+        self.track_times_s: list[float] = []
+        """Ground truth of the flight for tools (``--record``): sample times [s] ..."""
+        self.track_positions_m: list[tuple[float, float, float]] = []
+        """... and true positions, world ENU [m], at :data:`RECORD_RATE_HZ`."""
         self._session: Any = None
         self._publisher: Any = None
         self._task: asyncio.Task[None] | None = None
@@ -376,10 +384,33 @@ class SitlServer:
         quad.advance_to(t + self._dt, rotors)
         self.battery.update(self._dt, float(np.sum(quad.rotor_thrusts_n)), quad.armed)
         self.stats.steps += 1
+        if self.stats.steps % self._record_every == 0:
+            self.track_times_s.append(quad.time_s)
+            p = quad.position_enu_m
+            self.track_positions_m.append((float(p[0]), float(p[1]), float(p[2])))
         if self.config.zenoh_enabled and quad.time_s + 1e-9 >= self._next_frame_s:
             self._next_frame_s = max(self._next_frame_s + self._frame_interval, quad.time_s)
             self._publish_frame()
         self._publish_telemetry()
+
+    def record(self) -> dict[str, Any]:
+        """The ground truth of the run so far, JSON-ready: ``world``, the true track
+        (``times_s``, ``positions_enu_m`` in world ENU at :data:`RECORD_RATE_HZ`), the boot
+        pose (``origin_enu_m``: the local NED origin), ``collisions``, ``landed``, ``armed``
+        and the run statistics."""
+        quad = self.quad
+        return {
+            "world": self.world.name,
+            "origin_enu_m": list(self.geo.origin_enu_m),
+            "times_s": list(self.track_times_s),
+            "positions_enu_m": [list(p) for p in self.track_positions_m],
+            "collisions": int(quad.collisions),
+            "landed": bool(quad.landed),
+            "armed": bool(quad.armed),
+            "sim_time_s": float(quad.time_s),
+            "frames": int(self.stats.frames),
+            "slips": int(self.stats.slips),
+        }
 
     def _sync_arming(self) -> None:
         if self.autopilot.armed and not self.quad.armed:
