@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import functools
 import math
+import sys
 import tomllib
 from collections.abc import Mapping
 from dataclasses import dataclass
@@ -70,6 +71,8 @@ def _vec3(name: str, value: Any) -> Vec3:
     for i, v in enumerate(value):
         if isinstance(v, bool) or not isinstance(v, int | float):
             raise ValueError(f"{name}[{i}] must be a number, got {type(v).__name__} {v!r}")
+        if isinstance(v, int) and abs(v) > sys.float_info.max:
+            raise ValueError(f"{name}[{i}] must be finite, got an integer beyond float range")
         if not math.isfinite(v):
             raise ValueError(f"{name}[{i}] must be finite, got {v!r}")
         out.append(float(v))
@@ -207,7 +210,7 @@ class World:
                 raise ValueError(
                     f"start_yaw_deg must be a number, got {type(yaw).__name__} {yaw!r}"
                 )
-            if not math.isfinite(yaw):
+            if (isinstance(yaw, int) and abs(yaw) > sys.float_info.max) or not math.isfinite(yaw):
                 raise ValueError(f"start_yaw_deg must be finite, got {yaw!r}")
             raw_boxes = table.get("boxes", [])
             if not isinstance(raw_boxes, list | tuple):
@@ -514,6 +517,6 @@ def load_world(path_or_name: str | Path) -> World:
     try:
         with path.open("rb") as fh:
             table = tomllib.load(fh)
-    except tomllib.TOMLDecodeError as exc:
-        raise ValueError(f"{path}: not valid TOML: {exc}") from None
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError, RecursionError) as exc:
+        raise ValueError(f"{path}: not valid TOML: {type(exc).__name__}: {exc}"[:400]) from None
     return World.from_table(table, source=str(path))

@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import sys
 import tomllib
 import types
 import typing
@@ -848,6 +849,8 @@ def _convert(name: str, value: Any, hint: Any) -> Any:
     if hint is float:
         if isinstance(value, bool) or not isinstance(value, int | float):
             _fail(name, f"must be a number, got {type(value).__name__} {value!r}")
+        if isinstance(value, int) and abs(value) > sys.float_info.max:
+            _fail(name, "must be a finite number, got an integer beyond float range")
         return float(value)
     if hint is int:
         if isinstance(value, bool) or not isinstance(value, int):
@@ -921,8 +924,9 @@ def read_table(path: Path, _seen: tuple[Path, ...] = ()) -> dict[str, Any]:
     try:
         with path.open("rb") as fh:
             table = tomllib.load(fh)
-    except tomllib.TOMLDecodeError as exc:
-        raise ValueError(f"{path}: not valid TOML: {exc}") from exc
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError, RecursionError) as exc:
+        # RecursionError: tomllib on absurdly nested arrays; UnicodeDecodeError: not UTF-8.
+        raise ValueError(f"{path}: not valid TOML: {type(exc).__name__}: {exc}"[:400]) from None
     parents = table.pop("extends", [])
     if isinstance(parents, str):
         parents = [parents]

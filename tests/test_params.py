@@ -89,9 +89,14 @@ def test_missing_file_and_bad_toml(tmp_path: Path) -> None:
 
 
 def test_every_bundled_config_loads() -> None:
-    files = [p for p in CONFIG_DIR.rglob("*.toml") if "worlds" not in p.parts]
+    files = [p for p in CONFIG_DIR.rglob("*.toml") if not {"worlds", "service"} & set(p.parts)]
     for path in files:
         load_config(path)
+    # The daemon's configs are tacflight configs plus [service], [mavlink], [zenoh].
+    from tacflight.service.config import load_daemon_config
+
+    for path in CONFIG_DIR.glob("service/*.toml"):
+        load_daemon_config(path)
 
 
 def test_camera_intrinsics() -> None:

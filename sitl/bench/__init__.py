@@ -18,6 +18,7 @@ BENCHES = {
     "mapping": "sitl.bench.mapping",
     "mpc": "sitl.bench.mpc",
     "planning": "sitl.bench.planning",
+    "soak": "sitl.bench.soak",
 }
 """Benchmark name -> module."""
 

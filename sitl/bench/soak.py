@@ -1,0 +1,213 @@
+"""Soak: fly whole missions over randomly generated indoor worlds with each preset.
+
+``tacflight bench soak [--worlds N] [--presets A,B] [--seed S] [--size any|small|medium|large]
+[--max-sim-time S] [--min-coverage C] [--save-failures DIR] [--json PATH]`` (or
+``python -m sitl.bench.soak ...``) generates ``N`` worlds (:func:`sitl.worldgen.generate_world`
+with seeds ``S, S + 1, ...``), flies :func:`sitl.mission.run_mission` on each with every
+preset, prints a markdown table of coverage, collisions and how each mission ended, and
+returns the figures. A mission passes when it ends ``covered`` with coverage of at least
+``--min-coverage`` (0.97, the issue's bar) and no collision; a failing world is written to
+``--save-failures`` (default ``soak-failures/``) as a world file that
+``tacflight sim --world FILE --preset PRESET`` replays.
+
+Figures: ``missions``, ``passed``, ``failed``, ``min_coverage``, ``mean_coverage``,
+``collisions`` (total), ``sim_time_s`` and ``wall_s`` (totals), ``runs`` (one row per mission)
+and ``failures`` (world seed, preset, reason, file).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+import time
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+log = logging.getLogger(__name__)
+
+DEFAULT_PRESETS = ("tactical-greedy", "reckless-systematic")
+"""Both of the paper's presets."""
+
+MIN_COVERAGE = 0.97
+"""The coverage every soak mission must reach (issue 8, item 5)."""
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """The soak's flags."""
+    parser.add_argument("--worlds", type=int, default=20, help="worlds to generate (20)")
+    parser.add_argument("--presets", default=",".join(DEFAULT_PRESETS),
+                        help=f"comma-separated presets ({','.join(DEFAULT_PRESETS)})")
+    parser.add_argument("--seed", type=int, default=0,
+                        help="first world seed; world i has seed SEED + i (0)")
+    parser.add_argument("--size", default="any", help="world size class: any, small, medium, "
+                        "large (any)")
+    parser.add_argument("--max-sim-time", type=float, default=1800.0,
+                        help="give a mission up after this much sim time [s] (1800)")
+    parser.add_argument("--min-coverage", type=float, default=MIN_COVERAGE,
+                        help=f"coverage a mission must reach ({MIN_COVERAGE})")
+    parser.add_argument("--save-failures", metavar="DIR", default="soak-failures",
+                        help="write the worlds of failed missions here (soak-failures)")
+
+
+def failure_reason(figures: dict[str, Any], min_coverage: float = MIN_COVERAGE) -> str | None:
+    """Why a mission's figures fail the soak (ended other than ``covered``, coverage below
+    ``min_coverage``, any collision), or None if it passes."""
+    reasons = []
+    if figures.get("terminated") != "covered":
+        reasons.append(f"terminated {figures.get('terminated')}")
+    coverage = float(figures.get("coverage", 0.0))
+    if coverage < min_coverage:
+        reasons.append(f"coverage {coverage:.3f} < {min_coverage}")
+    if figures.get("collisions", 0):
+        reasons.append(f"{figures['collisions']} collision(s)")
+    return "; ".join(reasons) or None
+
+
+def run_soak(n_worlds: int, presets: Sequence[str] = DEFAULT_PRESETS, seed: int = 0, *,
+             size: str = "any", max_sim_time_s: float = 1800.0,
+             min_coverage: float = MIN_COVERAGE, save_dir: str | Path | None = None,
+             on_run: Callable[[dict[str, Any]], None] | None = None) -> dict[str, Any]:
+    """Fly every preset on ``n_worlds`` generated worlds (module docstring); returns the
+    figures. ``on_run(row)`` is called after each mission (progress). ``save_dir``: where
+    failing worlds are written (None: nowhere). Raises ``ValueError`` for ``n_worlds < 1``,
+    no presets, a bad seed or size, or a preset that does not load.
+    """
+    from sitl.mission import run_mission
+    from sitl.worldgen import generate_world, generated_comment, save_world
+    from tacflight.params import load_config
+
+    if isinstance(n_worlds, bool) or not isinstance(n_worlds, int) or n_worlds < 1:
+        raise ValueError(f"n_worlds must be an integer >= 1, got {n_worlds!r}")
+    if not presets:
+        raise ValueError("presets must name at least one preset")
+    configs = {name: load_config(name) for name in presets}
+    runs: list[dict[str, Any]] = []
+    failures: list[dict[str, Any]] = []
+    wall0 = time.perf_counter()
+    for i in range(n_worlds):
+        world_seed = seed + i
+        world = generate_world(world_seed, size=size)
+        extent = world.extent_m
+        saved: str | None = None
+        for preset, config in configs.items():
+            result = run_mission(world, config, world_name=world.name, preset_name=preset,
+                                 seed=world_seed, max_sim_time_s=max_sim_time_s)
+            f = result.figures
+            reason = failure_reason(f, min_coverage)
+            row = {
+                "world": world.name, "world_seed": world_seed, "size": size,
+                "extent_m": [round(float(v), 3) for v in extent],
+                "boxes": len(world.boxes), "preset": preset,
+                "terminated": f["terminated"], "coverage": f["coverage"],
+                "coverage_at_mission_end": f["coverage_at_mission_end"],
+                "collisions": f["collisions"], "min_clearance_m": f["min_clearance_m"],
+                "mission_time_s": f["mission_time_s"], "sim_time_s": f["sim_time_s"],
+                "landed": f["landed"], "wall_s": f["wall_s"],
+                "passed": reason is None, "reason": reason,
+            }
+            if reason is not None:
+                if save_dir is not None and saved is None:
+                    saved = str(save_world(world, Path(save_dir) / f"{world.name}.toml",
+                                           comment=generated_comment(world_seed, size)))
+                failures.append({"world_seed": world_seed, "world": world.name,
+                                 "preset": preset, "reason": reason, "file": saved})
+                log.warning("soak: %s with %s failed: %s (replay: tacflight sim --world %s "
+                            "--preset %s)", world.name, preset, reason,
+                            saved or f"<generate_world({world_seed}, size={size!r})>", preset)
+            runs.append(row)
+            if on_run is not None:
+                on_run(row)
+    coverages = [r["coverage"] for r in runs]
+    return {
+        "worlds": n_worlds, "presets": list(presets), "seed": seed, "size": size,
+        "min_coverage_required": min_coverage,
+        "missions": len(runs), "passed": sum(r["passed"] for r in runs),
+        "failed": len(failures),
+        "min_coverage": min(coverages), "mean_coverage": sum(coverages) / len(coverages),
+        "collisions": sum(r["collisions"] for r in runs),
+        "sim_time_s": sum(r["sim_time_s"] for r in runs),
+        "wall_s": time.perf_counter() - wall0,
+        "failures": failures, "runs": runs,
+    }
+
+
+_COLUMNS: tuple[tuple[str, str, str], ...] = (
+    ("world", "world", "{}"), ("seed", "world_seed", "{}"), ("size [m]", "extent_m", ""),
+    ("boxes", "boxes", "{}"), ("preset", "preset", "{}"), ("ended", "terminated", "{}"),
+    ("coverage", "coverage", "{:.3f}"), ("collisions", "collisions", "{}"),
+    ("min clearance [m]", "min_clearance_m", "{:.2f}"),
+    ("mission [s]", "mission_time_s", "{:.1f}"), ("sim [s]", "sim_time_s", "{:.1f}"),
+    ("wall [s]", "wall_s", "{:.1f}"), ("pass", "passed", ""),
+)
+
+
+def soak_markdown(result: dict[str, Any]) -> str:
+    """The soak's runs as a markdown table, a summary line and the failures."""
+    lines = ["| " + " | ".join(c[0] for c in _COLUMNS) + " |",
+             "|" + "---|" * len(_COLUMNS)]
+    for row in result["runs"]:
+        cells = []
+        for _, key, fmt in _COLUMNS:
+            value = row[key]
+            if key == "extent_m":
+                cells.append(" x ".join(f"{v:g}" for v in value))
+            elif key == "passed":
+                cells.append("yes" if value else f"**no**: {row['reason']}")
+            else:
+                cells.append(fmt.format(value) if value is not None else "–")
+        lines.append("| " + " | ".join(cells) + " |")
+    lines.append("")
+    lines.append(f"{result['passed']}/{result['missions']} missions passed (coverage >= "
+                 f"{result['min_coverage_required']}, no collision); min coverage "
+                 f"{result['min_coverage']:.3f}, mean {result['mean_coverage']:.3f}; "
+                 f"{result['collisions']} collision(s); {result['sim_time_s']:.0f} s sim in "
+                 f"{result['wall_s']:.0f} s wall.")
+    for f in result["failures"]:
+        lines.append(f"- FAIL world seed {f['world_seed']} ({f['world']}), {f['preset']}: "
+                     f"{f['reason']}" + (f"; replay: tacflight sim --world {f['file']} "
+                                         f"--preset {f['preset']}" if f["file"] else ""))
+    return "\n".join(lines)
+
+
+def run(args: argparse.Namespace) -> dict[str, Any]:
+    """Run the soak from parsed flags; prints the markdown table, returns the figures."""
+    presets = [p.strip() for p in args.presets.split(",") if p.strip()]
+
+    def progress(row: dict[str, Any]) -> None:
+        log.info("soak: %s %s: %s, coverage %.3f, %d collision(s), %.0f s wall",
+                 row["world"], row["preset"], row["terminated"], row["coverage"],
+                 row["collisions"], row["wall_s"])
+
+    result = run_soak(args.worlds, presets, args.seed, size=args.size,
+                      max_sim_time_s=args.max_sim_time, min_coverage=args.min_coverage,
+                      save_dir=args.save_failures or None, on_run=progress)
+    print(soak_markdown(result))
+    print()
+    return result
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """``python -m sitl.bench.soak``: the soak without the ``tacflight`` command; exit 1 if
+    a mission failed."""
+    parser = argparse.ArgumentParser(prog="python -m sitl.bench.soak",
+                                     description=(__doc__ or "").splitlines()[0])
+    parser.add_argument("--json", metavar="PATH", help="also write the figures as JSON")
+    add_arguments(parser)
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(message)s", stream=sys.stderr)
+    try:
+        result = run(args)
+    except ValueError as exc:
+        parser.error(str(exc))
+    if args.json:
+        path = Path(args.json)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(json.dumps(result, indent=2) + "\n")
+    return 0 if result["failed"] == 0 else 1
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
