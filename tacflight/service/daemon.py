@@ -97,6 +97,9 @@ FLIGHT_REPORT_PERIOD_S = 10.0
 KEYFRAME_PERIOD_S = 5.0
 """Period [s, wall] of the whole-map keyframes in the ``map`` telemetry."""
 
+_MAPPING = _FLYING | {MissionPhase.ARMING, MissionPhase.LAND, MissionPhase.FAILSAFE_LAND}
+"""Phases in which depth frames go into the map."""
+
 COMMANDS = frozenset({"start", "pause", "resume", "return", "land"})
 """Mission commands the ground station may send."""
 
@@ -852,7 +855,8 @@ class FlightDaemon:
             if step_due:
                 next_step = max(next_step + period_wall, now)  # late: no burst of steps
             g = self.guidance
-            if g is None or self.phase not in _FLYING | {MissionPhase.ARMING}:
+            # Frames are mapped from arming to touchdown (the descent sees the floor).
+            if g is None or self.phase not in _MAPPING:
                 if msg is not None:  # before the mission frames only prove the camera works
                     self.counters.frames_taken += 1
                 continue
