@@ -62,6 +62,8 @@ class DepthCamera:
         self._world = world
         self._rng = np.random.default_rng(seed)
         self._rays = pixel_rays(params)  # (H, W, 3), camera axes, x = 1
+        self._rays_yz = (np.ascontiguousarray(self._rays[..., 1]),
+                         np.ascontiguousarray(self._rays[..., 2]))
         self._range_per_depth = range_per_depth(params)  # (H, W)
         self._max_range_per_depth = float(self._range_per_depth.max())
         self._bounds_lo = np.asarray(world.bounds_min_m, dtype=float)
@@ -117,79 +119,99 @@ class DepthCamera:
         h, w = self._params.height_px, self._params.width_px
         origin = np.asarray(pose.position_enu_m, dtype=float).reshape(3)
         rot = pose.rotation()
-        if float(self._world.obstacle_distance(origin)) <= 0.0:
+        lo_rel = self._bounds_lo - origin
+        hi_rel = self._bounds_hi - origin
+        # Inside or on a solid (World.obstacle_distance(origin) <= 0, computed here at once for
+        # all boxes): nothing to see.
+        n_boxes = len(self._boxes_lo)
+        near = np.zeros(0)
+        if n_boxes:
+            gap = np.maximum(np.maximum(self._boxes_lo - origin, origin - self._boxes_hi), 0.0)
+            near = np.sqrt(np.einsum("ij,ij->i", gap, gap))
+        if min(float(np.min(-lo_rel)), float(np.min(hi_rel))) <= 0.0 or (
+                n_boxes and float(near.min()) <= 0.0):
             return np.zeros((h, w))
         # World-frame rays (x_cam = 1), one (H, W) plane per axis: reductions over a trailing
         # axis of 3 are slow in numpy, element-wise operations on planes are not.
-        dirs = np.einsum("ij,hwj->ihw", rot, self._rays)
-        dirs[dirs == 0.0] = _TINY
-        inv = 1.0 / dirs  # (3, H, W)
-        # Leaving the bounds box from inside: the nearest positive slab exit over the axes.
-        lo_rel = self._bounds_lo - origin
-        hi_rel = self._bounds_hi - origin
-        depth = np.full((h, w), np.inf)
+        ry, rz = self._rays_yz
+        dirs = np.empty((3, h, w))
         for ax in range(3):
+            np.multiply(ry, rot[ax, 1], out=dirs[ax])
+            dirs[ax] += rz * rot[ax, 2]
+            dirs[ax] += rot[ax, 0]
+        dirs[dirs == 0.0] = _TINY
+        inv = np.divide(1.0, dirs, out=dirs)  # (3, H, W)
+        # Leaving the bounds box from inside: the nearest positive slab exit over the axes.
+        depth = np.where(inv[0] > 0, hi_rel[0], lo_rel[0]) * inv[0]
+        for ax in (1, 2):
             np.minimum(depth, np.where(inv[ax] > 0, hi_rel[ax], lo_rel[ax]) * inv[ax], out=depth)
-        if not len(self._boxes_lo):
+        if not n_boxes:
             return depth
         max_range = self._params.max_range_m
-        gap = np.maximum(np.maximum(self._boxes_lo - origin, origin - self._boxes_hi), 0.0)
-        near = np.sqrt(np.einsum("ij,ij->i", gap, gap))
         # Front to back, so that boxes hidden behind nearer ones are skipped: a box's depth
         # anywhere is at least its distance divided by the largest range per depth.
-        min_depth = near / self._max_range_per_depth
-        boxes_lo_rel = self._boxes_lo - origin
-        boxes_hi_rel = self._boxes_hi - origin
-        for b in np.argsort(near, kind="stable"):
-            if near[b] > max_range:
-                break
-            rect = self._screen_rect(self._corners[b], origin, rot)
-            if rect is None:
+        order = np.argsort(near, kind="stable")
+        order = order[near[order] <= max_range]
+        if not len(order):
+            return depth
+        rects = self._screen_rects(self._corners[order], origin, rot)
+        min_depth = (near / self._max_range_per_depth)[order].tolist()
+        lo_rel_b = (self._boxes_lo[order] - origin).tolist()
+        hi_rel_b = (self._boxes_hi[order] - origin).tolist()
+        for n, (v0, v1, u0, u1) in enumerate(rects.tolist()):
+            if u1 <= u0 or v1 <= v0:
                 continue
-            v0, v1, u0, u1 = rect
             sub_depth = depth[v0:v1, u0:u1]
-            if sub_depth.max() <= min_depth[b]:
+            if sub_depth.max() <= min_depth[n]:
                 continue
-            t_near = np.full(sub_depth.shape, -np.inf)
-            t_far = np.full(sub_depth.shape, np.inf)
-            for ax in range(3):
+            lo_b, hi_b = lo_rel_b[n], hi_rel_b[n]
+            sub_inv = inv[0, v0:v1, u0:u1]
+            t1 = lo_b[0] * sub_inv
+            t2 = hi_b[0] * sub_inv
+            t_near = np.minimum(t1, t2)
+            t_far = np.maximum(t1, t2, out=t2)
+            for ax in (1, 2):
                 sub_inv = inv[ax, v0:v1, u0:u1]
-                t1 = boxes_lo_rel[b, ax] * sub_inv
-                t2 = boxes_hi_rel[b, ax] * sub_inv
+                t1 = lo_b[ax] * sub_inv
+                t2 = hi_b[ax] * sub_inv
                 np.maximum(t_near, np.minimum(t1, t2), out=t_near)
-                np.minimum(t_far, np.maximum(t1, t2), out=t_far)
-            hit = (t_near <= t_far) & (t_far >= 0.0)
-            t_hit = np.where(hit, np.maximum(t_near, 0.0), np.inf)
-            np.minimum(sub_depth, t_hit, out=sub_depth)
+                np.minimum(t_far, np.maximum(t1, t2, out=t2), out=t_far)
+            # A hit where the slabs overlap in front of the camera; the depth is the entry,
+            # or 0 if the camera is in the box's slabs at the start.
+            np.maximum(t_near, 0.0, out=t_near)
+            np.minimum(sub_depth, t_near, out=sub_depth, where=t_near <= t_far)
         return depth
 
-    def _screen_rect(
-        self, corners: np.ndarray, origin: np.ndarray, rot: np.ndarray
-    ) -> tuple[int, int, int, int] | None:
-        """Pixel rows v0:v1 and columns u0:u1 that can see a box (its 8 corners (8, 3) ENU [m]),
-        or None if it lies wholly behind the camera. The box is clipped to camera x >=
-        :data:`NEAR_PLANE_M` (corners in front, plus the points where its edges cross that
-        plane) and the bounding rectangle of the projected points, widened by a pixel, taken."""
-        cam = (corners - origin) @ rot  # (8, 3) camera coordinates
-        x = cam[:, 0]
+    def _screen_rects(self, corners: np.ndarray, origin: np.ndarray,
+                      rot: np.ndarray) -> np.ndarray:
+        """Pixel rows v0:v1 and columns u0:u1 (B, 4) int ``[v0, v1, u0, u1]`` that can see each
+        box (its 8 corners (B, 8, 3) ENU [m]); an empty range for a box wholly behind the
+        camera. Each box is clipped to camera x >= :data:`NEAR_PLANE_M` (corners in front,
+        plus the points where its edges cross that plane) and the bounding rectangle of the
+        projected points, widened by a pixel, taken. All boxes at once."""
+        cam = (corners - origin) @ rot  # (B, 8, 3) camera coordinates
+        x = cam[..., 0]
         front = x >= NEAR_PLANE_M
-        if not front.any():
-            return None
-        points = cam[front]
-        i, j = _EDGES[:, 0], _EDGES[:, 1]
-        crossing = front[i] != front[j]
-        if crossing.any():
-            ci, cj = cam[i[crossing]], cam[j[crossing]]
-            s = (NEAR_PLANE_M - ci[:, 0]) / (cj[:, 0] - ci[:, 0])
-            points = np.concatenate([points, ci + s[:, None] * (cj - ci)])
-        p = self._params
-        u = p.cx_px - p.fx_px * points[:, 1] / points[:, 0]
-        v = p.cy_px - p.fx_px * points[:, 2] / points[:, 0]
+        ci, cj = cam[:, _EDGES[:, 0]], cam[:, _EDGES[:, 1]]  # (B, 12, 3)
+        crossing = front[:, _EDGES[:, 0]] != front[:, _EDGES[:, 1]]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            s = (NEAR_PLANE_M - ci[..., 0]) / (cj[..., 0] - ci[..., 0])
+            cross_pts = ci + s[..., None] * (cj - ci)
+            points = np.concatenate([cam, cross_pts], axis=1)  # (B, 20, 3)
+            valid = np.concatenate([front, crossing], axis=1)
+            p = self._params
+            u = p.cx_px - p.fx_px * points[..., 1] / points[..., 0]
+            v = p.cy_px - p.fx_px * points[..., 2] / points[..., 0]
         w, h = p.width_px, p.height_px
-        u0 = int(np.clip(np.floor(u.min()) - 1, 0, w))
-        u1 = int(np.clip(np.ceil(u.max()) + 2, 0, w))
-        v0 = int(np.clip(np.floor(v.min()) - 1, 0, h))
-        v1 = int(np.clip(np.ceil(v.max()) + 2, 0, h))
-        if u1 <= u0 or v1 <= v0:
-            return None
-        return v0, v1, u0, u1
+        u_min = np.where(valid, u, np.inf).min(axis=1)
+        u_max = np.where(valid, u, -np.inf).max(axis=1)
+        v_min = np.where(valid, v, np.inf).min(axis=1)
+        v_max = np.where(valid, v, -np.inf).max(axis=1)
+        seen = front.any(axis=1)
+        with np.errstate(invalid="ignore"):
+            rect = np.stack([
+                np.clip(np.floor(v_min) - 1, 0, h), np.clip(np.ceil(v_max) + 2, 0, h),
+                np.clip(np.floor(u_min) - 1, 0, w), np.clip(np.ceil(u_max) + 2, 0, w),
+            ], axis=1)
+        rect[~seen] = 0
+        return rect.astype(np.int64)

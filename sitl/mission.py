@@ -113,7 +113,10 @@ def run_mission(
             pose = state.pose()
             guidance.on_depth(camera.frame(pose, t), pose)
         if k % sp_every == 0 or setpoint is None:
-            setpoint = guidance.step(t, state)
+            new_setpoint = guidance.step(t, state)
+            if new_setpoint is not setpoint:
+                setpoint = new_setpoint
+                command = TrajectorySetpoint.from_setpoint(setpoint)
         if k % rec_every == 0:
             times.append(t)
             positions.append(state.position_enu_m.copy())
@@ -139,8 +142,7 @@ def run_mission(
             quad.disarm()
             terminated = "covered"
             break
-        rotors = tracker.update(t, state, TrajectorySetpoint.from_setpoint(setpoint),
-                                landed=quad.landed)
+        rotors = tracker.update(t, state, command, landed=quad.landed)
         quad.advance_to(t + dt, rotors)
     t_end = k * dt
     if not times or times[-1] < t_end:

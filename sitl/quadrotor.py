@@ -50,7 +50,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -176,6 +176,7 @@ class Quadrotor:
         self._alloc_rows = tuple(tuple(float(v) for v in row) for row in alloc[1:])
         self._inv_tau = 1.0 / self.sim.motor_time_constant_s
         self._drag = self.sim.linear_drag_coeff_n_s_m
+        self._deriv = self._make_deriv()
 
         if initial_pose is None:
             if world is None:
@@ -240,6 +241,10 @@ class Quadrotor:
             raise ValueError(f"dt_s must lie in (0, 2 sim.motor_time_constant_s = "
                              f"{2.0 * self.sim.motor_time_constant_s:.4g}], got {dt_s!r}")
         self._set_command(rotor_commands_n)
+        self._step(dt)
+
+    def _step(self, dt: float) -> None:
+        """One step of ``dt`` [s] under the command in force."""
         if self._landed and sum(self._x[13:17]) > self._weight_n:
             self._landed = False
         if self._landed:
@@ -257,13 +262,15 @@ class Quadrotor:
         the controller's, without drift."""
         dt = self.sim.dt_s
         n = 0
-        while self._time_s + 0.5 * dt <= t_s:
-            self.step(rotor_commands_n)
-            n += 1
+        if self._time_s + 0.5 * dt <= t_s:
+            self._set_command(rotor_commands_n)
+            while self._time_s + 0.5 * dt <= t_s:
+                self._step(dt)
+                n += 1
         return n
 
     def _set_command(self, rotor_commands_n: Sequence[float] | np.ndarray) -> None:
-        cmd = [float(v) for v in np.asarray(rotor_commands_n, dtype=float).reshape(-1)]
+        cmd = np.asarray(rotor_commands_n, dtype=float).reshape(-1).tolist()
         if len(cmd) != 4 or not all(math.isfinite(v) for v in cmd):
             raise ValueError(f"rotor_commands_n must be 4 finite thrusts [N], got "
                              f"{rotor_commands_n!r}")
@@ -273,41 +280,49 @@ class Quadrotor:
         else:
             self._cmd = [0.0, 0.0, 0.0, 0.0]
 
-    def _deriv(self, s: list[float]) -> list[float]:
-        """ẋ of the 17-element state under the current (clipped) command."""
-        _, _, _, vx, vy, vz, qw, qx, qy, qz, wx, wy, wz, t1, t2, t3, t4 = s
-        u1 = t1 + t2 + t3 + t4
-        r2, r3, r4 = self._alloc_rows
-        u2 = r2[0] * t1 + r2[1] * t2 + r2[2] * t3 + r2[3] * t4
-        u3 = r3[0] * t1 + r3[1] * t2 + r3[2] * t3 + r3[3] * t4
-        u4 = r4[0] * t1 + r4[1] * t2 + r4[2] * t3 + r4[3] * t4
-        f = u1 * self._inv_m
+    def _make_deriv(self) -> Callable[[list[float], list[float]], list[float]]:
+        """``deriv(x, cmd)``: ẋ of the 17-element state under the (clipped) rotor commands
+        ``cmd`` (4,), as a closure over the vehicle's constants only (local look-ups: this is
+        the innermost loop; no reference to ``self``, so a copy of the vehicle stays
+        independent)."""
+        (a20, a21, a22, a23), (a30, a31, a32, a33), (a40, a41, a42, a43) = self._alloc_rows
+        inv_m = self._inv_m
         d = self._drag * self._inv_m
-        ax = f * 2.0 * (qx * qz + qw * qy) - d * vx
-        ay = f * 2.0 * (qy * qz - qw * qx) - d * vy
-        az = f * (1.0 - 2.0 * (qx * qx + qy * qy)) - d * vz - GRAVITY_M_S2
         ixx, iyy, izz = self._ixx, self._iyy, self._izz
+        kyz, kzx, kxy = izz - iyy, ixx - izz, iyy - ixx
         k = self._inv_tau
-        c1, c2, c3, c4 = self._cmd
-        return [
-            vx, vy, vz, ax, ay, az,
-            -0.5 * (qx * wx + qy * wy + qz * wz),
-            0.5 * (qw * wx + qy * wz - qz * wy),
-            0.5 * (qw * wy + qz * wx - qx * wz),
-            0.5 * (qw * wz + qx * wy - qy * wx),
-            (u2 - (izz - iyy) * wy * wz) / ixx,
-            (u3 - (ixx - izz) * wz * wx) / iyy,
-            (u4 - (iyy - ixx) * wx * wy) / izz,
-            (c1 - t1) * k, (c2 - t2) * k, (c3 - t3) * k, (c4 - t4) * k,
-        ]
+        g = GRAVITY_M_S2
+
+        def deriv(s: list[float], cmd: list[float]) -> list[float]:
+            _, _, _, vx, vy, vz, qw, qx, qy, qz, wx, wy, wz, t1, t2, t3, t4 = s
+            c1, c2, c3, c4 = cmd
+            f = (t1 + t2 + t3 + t4) * inv_m
+            return [
+                vx, vy, vz,
+                f * 2.0 * (qx * qz + qw * qy) - d * vx,
+                f * 2.0 * (qy * qz - qw * qx) - d * vy,
+                f * (1.0 - 2.0 * (qx * qx + qy * qy)) - d * vz - g,
+                -0.5 * (qx * wx + qy * wy + qz * wz),
+                0.5 * (qw * wx + qy * wz - qz * wy),
+                0.5 * (qw * wy + qz * wx - qx * wz),
+                0.5 * (qw * wz + qx * wy - qy * wx),
+                (a20 * t1 + a21 * t2 + a22 * t3 + a23 * t4 - kyz * wy * wz) / ixx,
+                (a30 * t1 + a31 * t2 + a32 * t3 + a33 * t4 - kzx * wz * wx) / iyy,
+                (a40 * t1 + a41 * t2 + a42 * t3 + a43 * t4 - kxy * wx * wy) / izz,
+                (c1 - t1) * k, (c2 - t2) * k, (c3 - t3) * k, (c4 - t4) * k,
+            ]
+
+        return deriv
 
     def _rk4(self, dt: float) -> None:
         x = self._x
+        deriv = self._deriv
+        c = self._cmd
         h2 = 0.5 * dt
-        k1 = self._deriv(x)
-        k2 = self._deriv([a + h2 * b for a, b in zip(x, k1, strict=True)])
-        k3 = self._deriv([a + h2 * b for a, b in zip(x, k2, strict=True)])
-        k4 = self._deriv([a + dt * b for a, b in zip(x, k3, strict=True)])
+        k1 = deriv(x, c)
+        k2 = deriv([a + h2 * b for a, b in zip(x, k1, strict=True)], c)
+        k3 = deriv([a + h2 * b for a, b in zip(x, k2, strict=True)], c)
+        k4 = deriv([a + dt * b for a, b in zip(x, k3, strict=True)], c)
         h6 = dt / 6.0
         x = [a + h6 * (b1 + 2.0 * (b2 + b3) + b4)
              for a, b1, b2, b3, b4 in zip(x, k1, k2, k3, k4, strict=True)]
@@ -462,7 +477,7 @@ class Quadrotor:
         """r̈ (3,) world frame [m/s²] now (0 while landed)."""
         if self._landed:
             return np.zeros(3)
-        return np.array(self._deriv(self._x)[3:6])
+        return np.array(self._deriv(self._x, self._cmd)[3:6])
 
     @property
     def state(self) -> VehicleState:

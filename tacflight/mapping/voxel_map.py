@@ -37,25 +37,31 @@ What later stages get
   axis-aligned box of voxels, O(1) per box from 3-D summed-area tables (Algorithm 2).
 * :meth:`distance_grid`, :meth:`obstacle_distance`, :meth:`nearest_obstacle_point`: the distance
   field d2(r̂_p, O) of eqs. (3)-(5) and (24), and the nearest obstacle point r_O of eq. (22), from an
-  exact Euclidean distance transform between voxel centres.
+  exact Euclidean distance transform between voxel centres
+  (:class:`tacflight.mapping.distance.DistanceField`), updated only in the part of the grid that
+  the voxels which entered or left O since the last query can reach.
 * :meth:`obstacle_points_in_box`: the obstacle points near a segment, for the MPC's collision
   constraints (17).
 * :class:`MapUpdate`: the voxels whose state changed in the last update, and which of them
   entered or left O (incremental LPA*).
 
-The summed-area tables and the distance field are derived state: they are rebuilt on first use
-after the map changed, and cached until it changes again.
+The summed-area tables and the distance field are derived state: they are brought up to date on
+first use after the map (for the distance field: O) changed, and cached until it changes again.
+They are never written in place, so copies of the map (``copy.deepcopy``) share them.
 
 The map has no clock and does no I/O.
 """
 
 from __future__ import annotations
 
+import copy
+import math
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
-from scipy import ndimage
 
+from tacflight.mapping.distance import DistanceField
 from tacflight.mapping.grid import VoxelGrid
 from tacflight.mapping.projection import pixel_rays, range_per_depth
 from tacflight.mapping.summed_area import box_sum, summed_area
@@ -129,7 +135,14 @@ class VoxelMap:
         self._cameras: dict[CameraParams, _CameraCache] = {}
         # Derived state, rebuilt on first use after a change: (version, tables).
         self._sat: tuple[int, np.ndarray, np.ndarray] = (-1, _EMPTY, _EMPTY)
-        self._edt: tuple[int, np.ndarray, np.ndarray] = (-1, _EMPTY, _EMPTY)
+        # The distance field of O, brought up to date on first use after O changed, from the
+        # voxels that entered or left O since (None: too many, recompute it all).
+        self._o_version = 0
+        self._o_pending: list[np.ndarray] | None = []
+        self._o_pending_size = 0
+        self._field = DistanceField(shape, self.grid.voxel_size_m)
+        self._field_version = 0
+        self._index_grid: tuple[int, np.ndarray] = (-1, _EMPTY)
 
     # ---------------------------------------------------------------------------------------
     # State
@@ -173,6 +186,21 @@ class VoxelMap:
         view = self._log_odds.view()
         view.setflags(write=False)
         return view
+
+    def __deepcopy__(self, memo: dict[int, Any]) -> VoxelMap:
+        """An independent copy (voxel states and log-odds copied). The derived state (box
+        tables, distance field, camera constants) is shared: it is never written in place,
+        only replaced, so sharing it is safe and saves copying several grids."""
+        new = object.__new__(type(self))
+        memo[id(self)] = new
+        new.__dict__.update(self.__dict__)
+        new._log_odds = self._log_odds.copy()
+        new._state = self._state.copy()
+        new._mark = np.zeros_like(self._mark)
+        new._cameras = dict(self._cameras)
+        new._o_pending = None if self._o_pending is None else list(self._o_pending)
+        new._field = copy.copy(self._field)
+        return new
 
     def counts(self) -> tuple[int, int, int]:
         """(voxels, explored voxels, occupied voxels in O) over the whole of V."""
@@ -370,20 +398,30 @@ class VoxelMap:
             grid.origin[a] + (np.arange(lo_ijk[a], hi_ijk[a]) + 0.5) * h - origin[a]
             for a in range(3)
         ]
-        # Camera-frame coordinates of every candidate centre, x = R^T (c - t), by broadcasting.
+        # Camera-frame coordinates x = R^T (c - t) of the candidate centres, column by column:
+        # the part from the column's (i, j), plus the part from k. Columns (their centres
+        # from k_lo to k_hi, a segment) that lie wholly behind the camera, beyond range or
+        # outside the field of view by more than a voxel's reach are dropped first.
         rt = rotation.T
-        cam = [
-            rt[row, 0] * axes[0][:, None, None]
-            + rt[row, 1] * axes[1][None, :, None]
-            + rt[row, 2] * axes[2][None, None, :]
-            for row in range(3)
-        ]
-        x, y, z = (c.reshape(-1) for c in cam)
-        dist = np.sqrt(x * x + y * y + z * z)
+        col = [rt[row, 0] * axes[0][:, None] + rt[row, 1] * axes[1][None, :] for row in range(3)]
+        up = [rt[row, 2] * axes[2] for row in range(3)]  # (nz,) per camera axis
+        cols = self._columns_in_view(camera, col, up, (axes[0][:, None], axes[1][None, :]), h)
+        if cols.size == 0:
+            return _EMPTY
+        x, y, z = ((c.reshape(-1)[cols][:, None] + u[None, :]).reshape(-1)
+                   for c, u in zip(col, up, strict=True))
         # Centres behind the camera or beyond range can't be missed; half a voxel of slack in
-        # x keeps the voxels the camera sits in or next to.
-        keep = np.flatnonzero((x > -0.5 * h) & (dist < r_max))
-        x, y, z, dist = x[keep], y[keep], z[keep], dist[keep]
+        # x keeps the voxels the camera sits in or next to. (A cheap test on the squared
+        # distance first, with slack, then the exact one on what is left.)
+        keep = x > -0.5 * h
+        d2 = x * x
+        d2 += y * y
+        d2 += z * z
+        keep &= d2 < (r_max * r_max) * (1.0 + 1e-9)
+        keep = np.flatnonzero(keep)
+        x, y, z = x[keep], y[keep], z[keep]
+        dist = np.sqrt(d2[keep])
+        in_range = dist < r_max
         fx = camera.fx_px
         with np.errstate(divide="ignore", invalid="ignore"):
             inv = 1.0 / np.maximum(x, 1e-9)
@@ -391,27 +429,100 @@ class VoxelMap:
             v = np.rint(camera.cy_px - fx * z * inv)
         width, height = camera.width_px, camera.height_px
         inside = (u >= 0) & (u < width) & (v >= 0) & (v < height) & (x > 0)
-        uc = np.clip(u, 0, width - 1).astype(np.int64)
-        vc = np.clip(v, 0, height - 1).astype(np.int64)
+        np.clip(u, 0, width - 1, out=u)
+        np.clip(v, 0, height - 1, out=v)
+        pixel = (v * width + u).astype(np.int64)
         # Centres outside the image: keep the voxel when the border ray through the clamped pixel
         # passes within it (its closest point to the centre lies inside the cube).
-        outside = np.flatnonzero(~inside)
+        outside = np.flatnonzero(~inside & in_range)
+        if outside.size:
+            outside = self._near_border(camera, outside, x, y, z, u, v, h)
         if outside.size:
             p = np.stack([x[outside], y[outside], z[outside]], axis=-1)
-            ray = cache.rays[vc[outside], uc[outside]]
+            ray = cache.rays.reshape(-1, 3)[pixel[outside]]
             s = np.einsum("ij,ij->i", ray, p) / np.einsum("ij,ij->i", ray, ray)
             offset = ray * np.maximum(s, 0.0)[:, None] - p
             offset_world = np.einsum("ij,kj->ik", offset, rotation)  # no BLAS threads
             inside[outside] = np.max(np.abs(offset_world), axis=1) <= 0.5 * h
-        free = inside & (dist < free_range[vc * width + uc])
-        sel = keep[free]
-        # Local index into the candidate box -> flat index into the grid.
-        n1, n2 = hi_ijk[1] - lo_ijk[1], hi_ijk[2] - lo_ijk[2]
-        i = sel // (n1 * n2) + lo_ijk[0]
-        rem = sel % (n1 * n2)
-        j = rem // n2 + lo_ijk[1]
-        k = rem % n2 + lo_ijk[2]
-        return (i * grid.shape[1] + j) * grid.shape[2] + k
+        free = inside & in_range
+        free &= dist < free_range[pixel]
+        # Index among the candidates -> flat index into the grid.
+        _, ny, nz = grid.shape
+        column_base = (np.arange(lo_ijk[0], hi_ijk[0])[:, None] * ny
+                       + np.arange(lo_ijk[1], hi_ijk[1])[None, :]) * nz
+        flat = column_base.reshape(-1)[cols][:, None] + np.arange(lo_ijk[2], hi_ijk[2])[None, :]
+        return flat.reshape(-1)[keep[free]]
+
+    @staticmethod
+    def _columns_in_view(
+        camera: CameraParams,
+        col: list[np.ndarray],
+        up: list[np.ndarray],
+        world_xy: tuple[np.ndarray, np.ndarray],
+        h: float,
+    ) -> np.ndarray:
+        """Flat indices into the (ni, nj) candidate columns of those whose centres can be
+        missed by a ray. ``col``: camera-frame x, y, z (ni, nj) of each column's (i, j) part;
+        ``up``: the k part (nk,) per axis, so a column's centres lie on the segment from
+        ``col + up[0]`` to ``col + up[-1]``; ``world_xy``: the columns' world x (ni, 1) and
+        y (1, nj) offsets from the camera [m]. A centre can be missed only with camera x >
+        -h/2, within range, and either inside the field of view (the wedge between the planes
+        of the image's outer pixel edges) or within √3/2 h of a border ray (so within that of
+        the wedge): a column whose segment is farther than that outside one of the four
+        planes, wholly at x <= -h/2 or horizontally beyond range is dropped. A linear function
+        is least at an end of a segment."""
+        reach = 0.5 * math.sqrt(3.0) * h * (1.0 + 1e-6) + 1e-9
+        ends = [[c + u[0] for c, u in zip(col, up, strict=True)],
+                [c + u[-1] for c, u in zip(col, up, strict=True)]]
+        ok = np.maximum(ends[0][0], ends[1][0]) > -0.5 * h
+        fx = camera.fx_px
+        # (slope, coordinate, sign): the plane coordinate = slope · x, outside where
+        # sign · (coordinate - slope · x) > 0.
+        planes = (
+            ((camera.cx_px + 0.5) / fx, 1, 1.0),  # left edge, u = -0.5
+            ((camera.cx_px - camera.width_px + 0.5) / fx, 1, -1.0),  # right edge
+            ((camera.cy_px + 0.5) / fx, 2, 1.0),  # top edge, v = -0.5
+            ((camera.cy_px - camera.height_px + 0.5) / fx, 2, -1.0),  # bottom edge
+        )
+        for slope, axis, sign in planes:
+            limit = reach * math.sqrt(1.0 + slope * slope)
+            s0 = sign * (ends[0][axis] - slope * ends[0][0])
+            s1 = sign * (ends[1][axis] - slope * ends[1][0])
+            ok &= np.minimum(s0, s1) <= limit
+        # Beyond range: a column's horizontal distance from the camera is a lower bound.
+        r_max = camera.max_range_m
+        dx, dy = world_xy
+        ok &= dx * dx + dy * dy < (r_max * r_max) * (1.0 + 1e-6)
+        return np.flatnonzero(ok)
+
+    @staticmethod
+    def _near_border(
+        camera: CameraParams,
+        outside: np.ndarray,
+        x: np.ndarray,
+        y: np.ndarray,
+        z: np.ndarray,
+        u: np.ndarray,
+        v: np.ndarray,
+        h: float,
+    ) -> np.ndarray:
+        """The candidates among ``outside`` (indices of centres projecting outside the image)
+        that the border-ray test could keep. The ray through pixel (u, v) lies in the plane of
+        its column, y = a x with a = (cx - u) / fx, and of its row, z = b x with
+        b = (cy - v) / fx: a centre farther than √3/2 h from either plane is farther than that
+        from the ray, so the ray cannot pass through its cube. (The plane distances are
+        |a x - y| / √(1 + a²) and |b x - z| / √(1 + b²); the tests use the largest |a|, |b|
+        over the image, which only keeps a few more.)"""
+        reach = 0.5 * math.sqrt(3.0) * h * (1.0 + 1e-6)
+        fx = camera.fx_px
+        a_max = max(camera.cx_px, camera.width_px - 1 - camera.cx_px) / fx
+        b_max = max(camera.cy_px, camera.height_px - 1 - camera.cy_px) / fx
+        xo = x[outside]
+        near = np.abs((camera.cx_px - u[outside]) * (xo / fx) - y[outside]) <= (
+            reach * math.sqrt(1.0 + a_max * a_max))
+        near &= np.abs((camera.cy_px - v[outside]) * (xo / fx) - z[outside]) <= (
+            reach * math.sqrt(1.0 + b_max * b_max))
+        return outside[near]
 
     def _apply(self, hit_flat: np.ndarray, free_flat: np.ndarray) -> MapUpdate:
         """Add the log-odds of one frame's hits and misses; return what changed."""
@@ -435,11 +546,16 @@ class VoxelMap:
         self._version += 1
         changed = flat[moved]
         was, now = before[moved], after[moved]
-        return MapUpdate(
-            changed,
-            changed[(now == OCCUPIED) & (was != OCCUPIED)],
-            changed[(was == OCCUPIED) & (now != OCCUPIED)],
-        )
+        added = changed[(now == OCCUPIED) & (was != OCCUPIED)]
+        removed = changed[(was == OCCUPIED) & (now != OCCUPIED)]
+        if added.size or removed.size:
+            self._o_version += 1
+            if self._o_pending is not None:
+                self._o_pending += [added, removed]
+                self._o_pending_size += added.size + removed.size
+                if self._o_pending_size > self.grid.n_voxels // 8:
+                    self._o_pending = None
+        return MapUpdate(changed, added, removed)
 
     # ---------------------------------------------------------------------------------------
     # Box counts (Algorithm 2)
@@ -447,11 +563,11 @@ class VoxelMap:
 
     def _tables(self) -> tuple[np.ndarray, np.ndarray]:
         if self._sat[0] != self._version:
-            self._sat = (
-                self._version,
-                summed_area(self._state != UNEXPLORED),
-                summed_area(self._state == OCCUPIED),
-            )
+            explored = summed_area(self._state != UNEXPLORED)
+            occupied = summed_area(self._state == OCCUPIED)
+            explored.setflags(write=False)
+            occupied.setflags(write=False)
+            self._sat = (self._version, explored, occupied)
         return self._sat[1], self._sat[2]
 
     def box_counts(
@@ -475,33 +591,39 @@ class VoxelMap:
     # Distance field (eqs. 3-5, 22, 24) and obstacle points (17)
     # ---------------------------------------------------------------------------------------
 
-    def _distance_field(self) -> tuple[np.ndarray, np.ndarray]:
-        if self._edt[0] != self._version:
+    def _distance_field(self) -> DistanceField:
+        if self._field_version != self._o_version:
             occupied = self._state == OCCUPIED
-            if occupied.any():
-                distance, nearest = ndimage.distance_transform_edt(
-                    ~occupied, sampling=self.grid.voxel_size_m, return_indices=True
-                )
-                nearest = np.moveaxis(nearest, 0, -1)
+            if self._o_pending is None:
+                self._field.recompute(occupied)
             else:
-                distance = np.full(self.grid.shape, np.inf)
-                nearest = np.full((*self.grid.shape, 3), -1, dtype=np.int32)
-            distance.setflags(write=False)
-            nearest.setflags(write=False)
-            self._edt = (self._version, distance, nearest)
-        return self._edt[1], self._edt[2]
+                self._field.update(occupied, np.concatenate([_EMPTY, *self._o_pending]))
+            self._o_pending, self._o_pending_size = [], 0
+            self._field_version = self._o_version
+        return self._field
 
     def distance_grid(self) -> np.ndarray:
         """d2(r̂_p, O) (nx, ny, nz) [m]: from each voxel centre to the nearest O voxel centre.
 
-        0 in O, +inf everywhere when O is empty. Read-only; recomputed on first use after a
-        change (an exact Euclidean distance transform).
+        0 in O, +inf everywhere when O is empty. Read-only; brought up to date on first use
+        after O changed (an exact Euclidean distance transform, recomputed only in the part
+        of the grid the change can reach: :mod:`tacflight.mapping.distance`).
         """
-        return self._distance_field()[0]
+        return self._distance_field().distance
 
     def nearest_obstacle_index_grid(self) -> np.ndarray:
-        """Voxel index (nx, ny, nz, 3) of the nearest O voxel of each voxel; -1 if O is empty."""
-        return self._distance_field()[1]
+        """Voxel index (nx, ny, nz, 3) int32 of the nearest O voxel of each voxel; -1 if O is
+        empty. Read-only."""
+        field = self._distance_field()
+        if self._index_grid[0] != self._field_version:
+            flat = field.nearest_flat
+            if flat.size and int(flat.reshape(-1)[0]) < 0:
+                grid = np.full((*self.grid.shape, 3), -1, dtype=np.int32)
+            else:
+                grid = np.stack(np.unravel_index(flat, self.grid.shape), axis=-1).astype(np.int32)
+            grid.setflags(write=False)
+            self._index_grid = (self._field_version, grid)
+        return self._index_grid[1]
 
     def _clamped_index(self, points_m: np.ndarray) -> np.ndarray:
         ijk = self.grid.index_of(np.asarray(points_m, dtype=float).reshape(-1, 3))
@@ -513,11 +635,11 @@ class VoxelMap:
         ``points_m``: (N, 3) ENU [m]; a point outside V uses the nearest voxel of V. NaN rows
         when O is empty.
         """
-        _, nearest = self._distance_field()
+        nearest = self._distance_field().nearest_flat
         ijk = self._clamped_index(points_m)
-        idx = nearest[ijk[:, 0], ijk[:, 1], ijk[:, 2]]
-        out = self.grid.center_of(idx)
-        out[idx[:, 0] < 0] = np.nan
+        flat = nearest[ijk[:, 0], ijk[:, 1], ijk[:, 2]]
+        out = self.grid.center_of(self.grid.unflat(np.maximum(flat, 0)))
+        out[flat < 0] = np.nan
         return out
 
     def obstacle_distance(self, points_m: np.ndarray) -> np.ndarray:
