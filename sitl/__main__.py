@@ -8,6 +8,13 @@ binds to loopback unless told otherwise. SIGINT / SIGTERM stop it cleanly.
 
 from __future__ import annotations
 
+import os
+
+# One BLAS thread: the hot paths are many small products, and idle OpenBLAS threads spin
+# (measured: twice the CPU for the same mission on a 2-core machine). Before numpy loads.
+for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
+
 import argparse
 import asyncio
 import contextlib

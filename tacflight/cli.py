@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 import sys
 from importlib.metadata import entry_points
 
@@ -39,6 +40,12 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     """Run the ``tacflight`` command line; returns the exit status."""
+    # One BLAS thread unless told otherwise, before any sub-command imports numpy: the hot
+    # paths are many small products and idle OpenBLAS threads spin (measured: twice the CPU
+    # for the same mission on a 2-core machine, identical results). Child processes (the
+    # demo's SITL and daemon) inherit it.
+    for var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+        os.environ.setdefault(var, "1")
     parser = build_parser()
     args = parser.parse_args(argv)
     logging.basicConfig(

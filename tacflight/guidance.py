@@ -210,7 +210,7 @@ class Guidance:
         if added.size or removed.size:
             self._pending_o.append(np.concatenate([added, removed]))
             if (self._near_path is not None and added.size
-                    and bool(np.any(np.isin(added, self._near_path)))):
+                    and bool(self._near_path[added].any())):
                 self._replan_now = True
 
     def restore(self, state_grid: np.ndarray, phase: Phase,
@@ -373,11 +373,13 @@ class Guidance:
         """The distance field LPA* sees: less ``guidance.planning_margin_m``, and with the voxels
         outside the height band set just above 0: blocked for the planner (below the
         clearance) but not in O (a start there may plan out)."""
-        out = np.array(distance_m, dtype=float)
+        d = np.asarray(distance_m, dtype=float)
         margin = self.params.planning_margin_m
         if margin > 0:
-            free = out > 0
-            out[free] = np.maximum(out[free] - margin, 1e-3)
+            out = np.maximum(d - margin, 1e-3)
+            out[d == 0.0] = 0.0  # O stays O
+        else:
+            out = np.array(d)
         band = self._out_of_band
         out[:, :, band] = np.minimum(out[:, :, band], 1e-3)
         return out
@@ -516,7 +518,8 @@ class Guidance:
         return self._follower.finished(t) and float(np.linalg.norm(pos - end)) < 0.5
 
     def _neighbourhood(self, vertices: np.ndarray) -> np.ndarray:
-        """Flat map indices of the voxels within the clearance (plus one voxel) of a path."""
+        """A flat boolean mask (n_voxels,) of the voxels within the clearance (plus one voxel)
+        of a path."""
         grid = self.map.grid
         ijk = self.planner.graph.ijk_of_vertex(vertices)
         r = math.ceil(self.config.planning.clearance_m / grid.voxel_size_m) + 1
@@ -524,7 +527,9 @@ class Guidance:
         offs = np.stack(np.meshgrid(d, d, d, indexing="ij"), axis=-1).reshape(-1, 3)
         near = (ijk[:, None, :] + offs[None, :, :]).reshape(-1, 3)
         near = near[grid.in_bounds(near)]
-        return np.unique(grid.flat(near))
+        mask = np.zeros(grid.n_voxels, dtype=bool)
+        mask[grid.flat(near)] = True
+        return mask
 
     # ----------------------------------------------------------------------------------------
     # MPC tick and setpoints
