@@ -12,10 +12,22 @@ Timing: ``solve_p50_s``, ``solve_p99_s``: wall time of the whole MPC step (map q
 barrier, OSQP update and warm-started solve, re-simulation, checks and flat-output recovery);
 ``p99_over_period`` = solve_p99_s / period_s. ``qp_warm_p50_s``: the QP alone as the MPC runs it
 (OSQP's update + warm-started solve). ``cold_p50_s``: the same QPs (the exact P, q, A, l, u of
-every ``--cold-every``-th step) solved by a fresh OSQP object, setup + solve, right after the
-warm solve; ``warm_speedup``: the median over those steps of cold / warm for the same QP. Both
-are OSQP's own timers and each pair is timed back to back, so the ratio compares like with like
-and hardly depends on the Python around it or on what else loads the machine.
+every ``--cold-every``-th step) solved by a fresh OSQP object with the MPC's settings
+(:meth:`~tacflight.trajectory.TacticalMpc.osqp_settings`, the same as the warm solver's), setup +
+solve, no warm start, right after the warm solve; ``warm_speedup``: the median over those steps
+of cold / warm for the same QP. Both are OSQP's own timers (the warm one includes OSQP's update
+time: new vectors, and the refactorizations for new weights or a new ρ) and each pair is timed
+back to back, so the ratio compares like with like and does not depend on the Python around it.
+It does depend on the load: the machine's other work slows the cold setups (allocation) more
+than the warm solves, so quote it from a quiet machine.
+
+The warm solver carries OSQP's step size ρ from solve to solve (see
+:class:`~tacflight.trajectory.TacticalMpc`); a fresh setup starts from OSQP's default ρ and
+adapts it after 50 iterations, which is most of a cold solve's iterations. To show how much of
+the speedup is the carried ρ rather than the warm start, ``cold_same_rho_p50_s`` solves the
+same QPs from a fresh setup started at the ρ the warm solve started with, and
+``warm_speedup_same_rho`` is the median of that over warm (the speedup of the warm start alone
+against a cold solve that somehow knew the right ρ).
 ``cold_step_p50_s``: the same steps planned by a fresh :class:`~tacflight.trajectory.TacticalMpc`
 (building the QP's structure, setup, cold solve; wall time), and ``warm_speedup_step`` =
 cold_step_p50_s / solve_p50_s.
@@ -118,6 +130,15 @@ def _fly(world: Any, cfg: Any, args: argparse.Namespace, acc: dict[str, Any]) ->
                 acc["cold"].append(cold)
                 acc["cold_iters"].append(int(res.info.iter))
                 acc["pair"].append(cold / max(acc["qp_warm"][-1], 1e-9))
+                rho = sol.info.rho
+                if np.isfinite(rho):
+                    solver = osqp.OSQP()
+                    solver.setup(p_mat, q, a_mat, lo, hi, **{**mpc.osqp_settings(), "rho": rho})
+                    res = solver.solve(raise_error=False)
+                    cold = res.info.setup_time + res.info.solve_time
+                    acc["cold_rho"].append(cold)
+                    acc["cold_rho_iters"].append(int(res.info.iter))
+                    acc["pair_rho"].append(cold / max(acc["qp_warm"][-1], 1e-9))
             if k % max(1, args.fresh_every) == 0 and k > 0:
                 fresh_cases.append((t, chi.copy(), follower.progress_at(t)))
             last = sol
@@ -182,7 +203,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     worlds = args.world or ["office"]
     acc: dict[str, Any] = {
         "step": [], "qp_warm": [], "iters": [], "cold": [], "cold_iters": [], "clearance": [],
-        "fresh": [], "pair": [],
+        "fresh": [], "pair": [], "cold_rho": [], "cold_rho_iters": [], "pair_rho": [],
         "pushes": 0, "infeasible": 0, "limit_breaches": 0, "box_breaches": 0, "collisions": 0,
         "min_clearance_m": np.inf, "max_speed_m_s": 0.0, "max_tilt_rad": 0.0,
         "min_rotor_n": np.inf, "max_rotor_n": 0.0, "samples": 0, "flight_s": 0.0,
@@ -208,11 +229,17 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         "qp_warm_p50_s": float(np.percentile(warm, 50)),
         "cold_p50_s": float(np.percentile(cold, 50)),
         "warm_speedup": float(np.percentile(acc["pair"], 50)) if acc["pair"] else 0.0,
+        "cold_same_rho_p50_s": float(np.percentile(acc["cold_rho"], 50))
+        if acc["cold_rho"] else float("nan"),
+        "warm_speedup_same_rho": float(np.percentile(acc["pair_rho"], 50))
+        if acc["pair_rho"] else 0.0,
         "cold_step_p50_s": float(np.percentile(fresh, 50)),
         "warm_speedup_step": float(np.percentile(fresh, 50) / np.percentile(step, 50)),
         "warm_iterations_p50": float(np.percentile(acc["iters"], 50)) if acc["iters"] else 0.0,
         "cold_iterations_p50": float(np.percentile(acc["cold_iters"], 50))
         if acc["cold_iters"] else 0.0,
+        "cold_same_rho_iterations_p50": float(np.percentile(acc["cold_rho_iters"], 50))
+        if acc["cold_rho_iters"] else 0.0,
         "weight_updates_ratio": acc["pushes"] / max(1, len(acc["step"])),
         "constraint_violations": violations,
         "limit_breaches": acc["limit_breaches"],

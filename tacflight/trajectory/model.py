@@ -139,6 +139,25 @@ class DiscreteModel:
             out[j + 1] = self.a @ out[j] + self.b @ u
         return out
 
+    def lifted(self, n_steps: int) -> tuple[np.ndarray, np.ndarray]:
+        """The N-step response as two matrices: the states (N + 1, 14), flattened row by row,
+        are ``phi @ chi0 + gamma @ lam.ravel()``, ``phi`` ((N + 1) 14, 14) = [A^j] and
+        ``gamma`` ((N + 1) 14, 4 N) = [A^(j-1-i) B] for i < j (the same as :meth:`simulate` up to
+        rounding, as one product instead of N)."""
+        n_x, n_u = self.b.shape
+        if n_steps < 1:
+            raise ValueError(f"n_steps must be >= 1, got {n_steps!r}")
+        powers = np.empty((n_steps + 1, n_x, n_x))
+        powers[0] = np.eye(n_x)
+        for j in range(n_steps):
+            powers[j + 1] = self.a @ powers[j]
+        gamma = np.zeros((n_steps + 1, n_x, n_steps, n_u))
+        for j in range(1, n_steps + 1):
+            for i in range(j):
+                gamma[j, :, i, :] = powers[j - 1 - i] @ self.b
+        return (powers.reshape((n_steps + 1) * n_x, n_x),
+                gamma.reshape((n_steps + 1) * n_x, n_steps * n_u))
+
 
 def zoh(a_cont: np.ndarray, b_cont: np.ndarray, dt_s: float) -> tuple[np.ndarray, np.ndarray]:
     """Zero-order-hold discretization of ẋ = a x + b u over ``dt_s`` [s].

@@ -65,12 +65,17 @@ Numerics. The sparse P (upper triangle) and A are built once. A is constant (dyn
 fixed-normal corridors, envelope). Every solve recomputes q, l, u and the time-varying weights
 (w c², w c, w per step); the weights go to OSQP with ``update(Px=...)`` (and a refactorization)
 only when one has moved by more than ``weight_update_tolerance`` since it last did, otherwise
-the held weights are used with exact targets and only ``update(q, l, u)`` is called. The
+the held weights are used with exact targets and only ``update(q, l, u)`` is called (P is
+built as a matrix only on a push, or when :attr:`TacticalMpc.last_qp` asks for it). The
 warm start is the previous solution carried over in the terminal-anchored frame (linearly
 extrapolated from the last two): its inputs λ re-simulated from the new initial state, and its
 duals (see :meth:`TacticalMpc._warm_start` for why this beats the time-shifted solution
-here). The barrier, which is about the vehicle
-at a given time, is evaluated along the previous solution shifted by the elapsed steps. A
+here). OSQP's ADMM step size ρ is carried too: each solve starts from a smoothed multiple of
+the ρ OSQP estimated at the end of the previous ones (``_RHO_GAIN``), changed, with one
+refactorization, only when it has moved by a factor of 3; a fresh setup starts from OSQP's
+default and needs about 50 iterations before OSQP adapts it. The barrier, which is about the
+vehicle at a given time, is evaluated along the previous solution shifted by the elapsed steps.
+Re-simulations use the lifted form of (13) (one matrix product, built once). A
 solution is re-simulated through (13) from χ(t) (so the returned trajectory satisfies the
 dynamics exactly) and checked against every constraint row; OSQP failing, an infeasible QP, or
 a re-simulated solution breaking a row by more than ``_ROW_TOL`` (1 cm in SI units; 5 cm
@@ -135,6 +140,22 @@ _YAW_TARGET_MIN_M = 0.25
 """Below this horizontal distance to the horizon's end point the yaw target is kept [m]."""
 _N_ENV = 8
 """Rows of the tilt envelope a step."""
+_RHO_GAIN = 1.5
+"""Warm solves start with ρ = this times a running (geometric, weight ``_RHO_SMOOTHING``) mean
+of OSQP's ρ estimates at the ends of the previous solves. Measured on the office bench (2,840
+replayed steps, the same warm starts, α = 1.4; mean ADMM iterations): OSQP's own adaptation
+alone (every 50 iterations, which warm solves rarely reach, and it settles low, near 0.002,
+because a warm solve stops on its dual residual with the primal one far inside its tolerance)
+30.8, warehouse 33.6; ρ = 2 x the last estimate 20.7, but after a hard solve it could sit at
+0.1 for ten steps of 200 iterations (its own estimate keeps it there); this smoothed 1.5 x
+estimate 17.9, warehouse 18.1; the best fixed ρ for these problems, 0.01, 17.0, which a
+constant would not carry over to other weights."""
+_RHO_SMOOTHING = 0.1
+"""Weight of the newest estimate in the running mean of log ρ estimates."""
+_RHO_TOLERANCE = 3.0
+"""ρ is changed only when the target is more than this factor away (each change refactors)."""
+_RHO_MIN, _RHO_MAX = 1e-6, 1e6
+"""Clamp of the carried ρ (OSQP's own limits)."""
 
 
 class MpcInfeasible(RuntimeError):
@@ -152,10 +173,12 @@ class MpcInfeasible(RuntimeError):
 class SolveInfo:
     """How OSQP did. ``status``: OSQP's status name. ``iterations``: ADMM iterations.
     ``setup_time_s``, ``update_time_s``, ``solve_time_s``: OSQP's own timings [s] (setup only on
-    the first solve, update on the others). ``warm_started``: whether the previous
+    the first solve, update on the others, including the refactorizations for new weights or a
+    new ρ). ``warm_started``: whether the previous
     solution seeded it. ``max_row_violation``: the largest constraint breach of the
     re-simulated solution (SI units). ``weights_updated``: whether new weights went to OSQP
-    (which then refactored its KKT matrix)."""
+    (which then refactored its KKT matrix). ``rho``: the ADMM step size ρ the solve started
+    with (NaN if OSQP's own adaptation had moved it to a value it does not report)."""
 
     status: str
     iterations: int
@@ -165,6 +188,7 @@ class SolveInfo:
     warm_started: bool
     max_row_violation: float
     weights_updated: bool
+    rho: float = math.nan
 
 
 @dataclass(frozen=True)
@@ -352,6 +376,7 @@ class TacticalMpc:
         self.model = LinearModel.from_params(params)
         self.discrete = self.model.discretize(params.dt_s)
         self.n_steps = params.horizon_steps
+        self._lift_phi, self._lift_gamma = self.discrete.lifted(self.n_steps)
         self.normals = corridor_normals(params.corridor_directions)
         self.nominal_speed_m_s = params.waypoint_spacing_m / (params.steps_per_stride
                                                               * params.dt_s)
@@ -364,8 +389,12 @@ class TacticalMpc:
         self._clock: PathClock | None = None
         self._cache_key: tuple[int, int, object] | None = None
         self._cache_refs: tuple[object, object] | None = None  # keeps the keyed ids alive
-        self._last_qp: tuple[sp.csc_matrix, np.ndarray, sp.csc_matrix, np.ndarray,
-                             np.ndarray] | None = None
+        self._last_qp: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None  # q, l, u
+        self._p_data: np.ndarray | None = None  # CSC data of P with the held weights
+        self._p_matrix: sp.csc_matrix | None = None  # P built from it, on demand
+        self._rho: float | None = None  # ρ OSQP is at (None: unknown, OSQP adapted it)
+        self._rho_next: float | None = None  # ρ the next solve should start with
+        self._log_rho: float | None = None  # running mean of log(_RHO_GAIN x ρ estimate)
         self.n_weight_updates = 0
         """Solves that handed new weights to OSQP (and refactored)."""
         self.n_solves = 0
@@ -510,17 +539,52 @@ class TacticalMpc:
     @property
     def last_qp(self) -> tuple[sp.csc_matrix, np.ndarray, sp.csc_matrix, np.ndarray,
                                np.ndarray] | None:
-        """(P, q, A, l, u) of the last solve, exactly as OSQP saw it (for benchmarks)."""
-        return self._last_qp
+        """(P, q, A, l, u) of the last solve, exactly as OSQP saw it (for benchmarks; P is
+        built on first access, not every solve)."""
+        if self._last_qp is None:
+            return None
+        q, lo, hi = self._last_qp
+        return self._p_csc(), q, self._a_matrix, lo, hi
+
+    def _p_csc(self) -> sp.csc_matrix:
+        """P (upper triangle) with the held weights, built once per weight push."""
+        assert self._p_data is not None
+        if self._p_matrix is None:
+            pat = self._p_pattern
+            self._p_matrix = sp.csc_matrix((self._p_data, pat.indices.copy(),
+                                            pat.indptr.copy()), shape=pat.shape)
+        return self._p_matrix
+
+    def _rho_needs_update(self) -> bool:
+        target = self._rho_next
+        if target is None:
+            return False
+        current = self._rho
+        return current is None or max(target / current, current / target) > _RHO_TOLERANCE
+
+    def _carry_rho(self) -> None:
+        """Start the solve with the carried ρ (see ``_RHO_GAIN``) if it is more than
+        ``_RHO_TOLERANCE`` away from the current one or OSQP has moved the current one itself
+        (each change refactors the KKT matrix; OSQP counts it in its update time)."""
+        if self._solver is not None and self._rho_needs_update():
+            assert self._rho_next is not None
+            self._solver.update_settings(rho=self._rho_next)
+            self._rho = self._rho_next
 
     def osqp_settings(self) -> dict[str, object]:
-        """The OSQP settings the MPC uses (termination checked every 5 iterations, so a good
-        warm start stops early; no polishing)."""
+        """The OSQP settings the MPC uses, for its own solver and for any fresh setup of the
+        same QP (benchmarks): termination checked every 5 iterations (a check costs about as
+        much as an iteration here, and a warm start stops early), no polishing, relaxation
+        α = 1.4 instead of OSQP's 1.6 (``tacflight bench mpc``, office tour, 2,841 solves:
+        warm solves a median 10 iterations, mean 17.3, against 15 and 20.5 at 1.6; warehouse
+        mean 15.6 against 17.8; a fresh setup takes 55 either way). ρ is OSQP's default at
+        setup; :meth:`plan` then carries it from solve to solve."""
         return {
             "eps_abs": self.params.osqp_eps_abs,
             "eps_rel": self.params.osqp_eps_rel,
             "max_iter": self.params.osqp_max_iter,
             "check_termination": 5,
+            "alpha": 1.4,
             "polishing": False,
             "verbose": False,
             "warm_starting": True,
@@ -673,11 +737,12 @@ class TacticalMpc:
         weights = np.stack([w * c * c, w * c, w])  # (3, N): r-r, r-λ, λ-λ
         push = self._held is None or p.weight_update_tolerance == 0.0 or bool(np.any(
             np.abs(weights - self._held) > p.weight_update_tolerance * np.abs(self._held)))
-        if push:
+        if push or self._solver is None:
             self._held = weights
+            self._p_data = self._p_pattern.data(self._p_values(weights))
+            self._p_matrix = None
         held = self._held
-        assert held is not None
-        p_vals = self._p_values(held)
+        assert held is not None and self._p_data is not None
         q = self._q_vector(held, target_m - terminal, waypoints - terminal, c)
         lo_b, hi_b = self._bounds(x0, corridors, step_corridor, terminal, acc_end, at_end)
 
@@ -689,13 +754,17 @@ class TacticalMpc:
 
         if self._solver is None:
             self._solver = osqp.OSQP()
-            self._solver.setup(self._p_pattern.matrix(p_vals), q, self._a_matrix, lo_b, hi_b,
+            self._solver.setup(self._p_csc(), q, self._a_matrix, lo_b, hi_b,
                                **self.osqp_settings())
+            self._rho = float(self._solver.settings.rho)
             push = True
-        elif push:
-            self._solver.update(q=q, l=lo_b, u=hi_b, Px=self._p_pattern.data(p_vals))
         else:
-            self._solver.update(q=q, l=lo_b, u=hi_b)
+            self._carry_rho()
+            if push:
+                self._solver.update(q=q, l=lo_b, u=hi_b, Px=self._p_data)
+            else:
+                self._solver.update(q=q, l=lo_b, u=hi_b)
+        rho_used = math.nan if self._rho is None else self._rho
         if push:
             self.n_weight_updates += 1
         if warm:
@@ -706,7 +775,9 @@ class TacticalMpc:
         info = res.info
         setup_time = float(getattr(info, "setup_time", 0.0))
         update_time = float(getattr(info, "update_time", 0.0))
-        self._last_qp = (self._p_pattern.matrix(p_vals), q, self._a_matrix, lo_b, hi_b)
+        self._last_qp = (q, lo_b, hi_b)
+        if int(getattr(info, "rho_updates", 0)) > 0:
+            self._rho = None  # OSQP moved ρ itself, to a value it does not report
         status_val = int(info.status_val)
         status_name = osqp.SolverStatus(status_val).name
         if status_val not in (int(osqp.SolverStatus.OSQP_SOLVED),
@@ -718,7 +789,7 @@ class TacticalMpc:
         # --- re-simulate, check, recover ----------------------------------------------------
         z = np.asarray(res.x, dtype=float)
         lam = z[: _NZ * n_steps].reshape(n_steps, _NZ)[:, N_STATES:]
-        local = self.discrete.simulate(x0, lam)
+        local = self._simulate(x0, lam)
         z_sim = np.concatenate([np.hstack([local[:-1], lam]).ravel(), local[-1]])
         az = self._a_matrix @ z_sim
         viol = np.maximum(np.maximum(lo_b - az, az - hi_b), 0.0)
@@ -747,18 +818,30 @@ class TacticalMpc:
             terminal_accel_m_s2=acc_end, yaw_target_rad=float(yaw_f), barrier_weights=w_inv,
             offset=offset,
             info=SolveInfo(status_name, int(info.iter), setup_time, update_time,
-                           float(info.solve_time), warm, worst, bool(push)),
+                           float(info.solve_time), warm, worst, bool(push), rho_used),
             model=self.model, vehicle=self.vehicle,
         )
         if self._prev is not None and self._prev_y is not None:
             self._older = (self._prev.t0_s, self._prev.inputs, self._prev_y)
         self._prev = solution
         self._prev_y = np.asarray(res.y, dtype=float).copy()
+        estimate = float(getattr(info, "rho_estimate", math.nan))
+        if math.isfinite(estimate) and estimate > 0.0:
+            log_est = math.log(_RHO_GAIN * estimate)
+            self._log_rho = log_est if self._log_rho is None else (
+                (1.0 - _RHO_SMOOTHING) * self._log_rho + _RHO_SMOOTHING * log_est)
+            self._rho_next = min(max(math.exp(self._log_rho), _RHO_MIN), _RHO_MAX)
         return solution
 
     # ----------------------------------------------------------------------------------------
     # Pieces of a solve
     # ----------------------------------------------------------------------------------------
+
+    def _simulate(self, x0: np.ndarray, lam: np.ndarray) -> np.ndarray:
+        """States (N + 1, 14) of (13) from ``x0`` (14,) under ``lam`` (N, 4), in the solve's
+        coordinates (:meth:`~tacflight.trajectory.model.DiscreteModel.lifted`, built once)."""
+        return (self._lift_phi @ x0 + self._lift_gamma @ np.ravel(lam)).reshape(
+            self.n_steps + 1, N_STATES)
 
     def _shift_steps(self, t_s: float) -> int | None:
         """Whole steps since the previous solve, or None if it cannot seed this one."""
@@ -886,9 +969,15 @@ class TacticalMpc:
 
         λ lives in the frame anchored at the horizon's end waypoint, which recedes with the
         horizon; in that frame consecutive plans are nearly the same, step for step, and change
-        smoothly from one solve to the next. (Shifting the previous solution by the elapsed
-        steps, the textbook choice, describes a plan whose terminal did not recede, and took
-        about twice as many OSQP iterations; the extrapolation saves another fifth.)
+        smoothly from one solve to the next. Shifting the previous solution by the elapsed
+        steps, the textbook choice, describes a plan whose terminal did not recede; measured
+        again on 135 office steps (fresh OSQP at ρ = 0.01, iterations to the tolerance): this
+        warm start 13 (median), the un-extrapolated one 16, the time-shifted inputs (with the
+        change of frame folded into λ, so the physical plan is the same) and these duals 16,
+        time-shifted inputs and time-shifted duals (row blocks moved one step, the new last
+        block 0) 40: the shifted duals are what loses. Extrapolating the duals as well as λ is
+        about neutral in iterations (without it: office 2 % more, warehouse 9 % fewer) but on the
+        reckless preset it left fewer solves infeasible (2 against 5 over the office tour).
         """
         prev = self._prev
         assert prev is not None and self._prev_y is not None
@@ -900,7 +989,7 @@ class TacticalMpc:
             if gap_now > 0 and abs(gap_now - gap_before) <= 1e-6 * max(1.0, abs(gap_now)):
                 lam = 2.0 * lam - older[1]
                 y = 2.0 * y - older[2]
-        chi = self.discrete.simulate(x0, lam)
+        chi = self._simulate(x0, lam)
         x = np.concatenate([np.hstack([chi[:-1], lam]).ravel(), chi[-1]])
         return x, np.array(y, dtype=float)
 

@@ -64,6 +64,23 @@ def test_zoh_matches_simulation_of_the_continuous_model() -> None:
         np.testing.assert_allclose(states[j + 1], chi, rtol=1e-7, atol=1e-9)
 
 
+def test_lifted_response_is_the_step_by_step_simulation() -> None:
+    params = TrajectoryParams()
+    disc = LinearModel.from_params(params).discretize(params.dt_s)
+    rng = np.random.default_rng(7)
+    n = 17
+    chi0 = rng.normal(size=14)
+    lam = rng.normal(size=(n, 4)) * 3.0
+    phi, gamma = disc.lifted(n)
+    assert phi.shape == ((n + 1) * 14, 14) and gamma.shape == ((n + 1) * 14, 4 * n)
+    lifted = (phi @ chi0 + gamma @ lam.ravel()).reshape(n + 1, 14)
+    np.testing.assert_allclose(lifted, disc.simulate(chi0, lam), rtol=1e-12, atol=1e-12)
+    # causal: an input acts on the states after it only
+    np.testing.assert_array_equal(gamma.reshape(n + 1, 14, n, 4)[3, :, 3:, :], 0.0)
+    with pytest.raises(ValueError, match="n_steps"):
+        disc.lifted(0)
+
+
 def test_intra_step_propagation_is_exact() -> None:
     params = TrajectoryParams()
     model = LinearModel.from_params(params)

@@ -296,6 +296,46 @@ def test_constraint_matrix_is_built_once_and_weights_pushed_on_change() -> None:
     assert d < 0.1
 
 
+def test_warm_solves_carry_rho_and_beat_a_fresh_setup_of_the_same_qp() -> None:
+    """Every warm solve, started from the carried-over previous solution with the carried ρ,
+    takes fewer ADMM iterations than a fresh OSQP setup of exactly the same QP with the same
+    settings, and than one started at the same ρ, so the warm start itself helps too (iteration
+    counts are deterministic; no timings)."""
+    import osqp
+
+    path = WaypointPath(np.array([[0.0, 0.0, 1.2], [6.0, 0.0, 1.2], [6.0, 6.0, 1.2]]))
+    mpc = TacticalMpc(TACTICAL, VEHICLE)
+    follower = PathFollower(mpc, path, 0.0)
+    chi = chi_from_kinematics([0.0, 0.0, 1.2])
+    warm, cold, cold_same_rho, rhos = [], [], [], []
+    for k in range(40):
+        t = round(k * TACTICAL.replan_period_s, 9)
+        sol = follower.plan(t, chi, PointObstacles([]))
+        chi = sol.state_at(t + TACTICAL.replan_period_s)
+        rhos.append(sol.info.rho)
+        if k < 5:
+            continue
+        fresh = osqp.OSQP()
+        fresh.setup(*mpc.last_qp, **mpc.osqp_settings())
+        res = fresh.solve(raise_error=False)
+        assert res.info.status == "solved"
+        # the last QP as returned is the one OSQP solved: the fresh solve agrees with the plan
+        lam = np.asarray(res.x)[: 18 * TACTICAL.horizon_steps].reshape(-1, 18)[:, 14:]
+        np.testing.assert_allclose(lam, sol.inputs, atol=0.05)
+        warm.append(sol.info.iterations)
+        cold.append(res.info.iter)
+        fresh = osqp.OSQP()
+        fresh.setup(*mpc.last_qp, **{**mpc.osqp_settings(), "rho": sol.info.rho})
+        cold_same_rho.append(fresh.solve(raise_error=False).info.iter)
+    assert rhos[0] == pytest.approx(0.1)  # OSQP's default at setup
+    assert all(math.isfinite(r) and r > 0 for r in rhos)
+    assert any(abs(r - 0.1) > 0.05 for r in rhos[1:])  # then the carried one
+    assert all(w < c for w, c in zip(warm, cold, strict=True))
+    assert np.median(warm) <= 0.5 * np.median(cold)
+    assert all(w <= c for w, c in zip(warm, cold_same_rho, strict=True))
+    assert np.median(warm) < np.median(cold_same_rho)
+
+
 def test_barrier_weights_come_from_the_previous_solution() -> None:
     path = WaypointPath(np.array([[0.0, 0.0, 1.2], [8.0, 0.0, 1.2]]))
     params = dataclasses.replace(TACTICAL, weight_update_tolerance=0.0)

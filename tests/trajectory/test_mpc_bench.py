@@ -25,3 +25,5 @@ def test_mpc_bench_writes_its_figures(tmp_path: Path, capsys) -> None:
     assert figures["infeasible"] == 0
     assert figures["min_clearance_m"] > 0.25
     assert figures["warm_speedup"] > 0 and figures["cold_iterations_p50"] > 0
+    assert figures["warm_speedup_same_rho"] > 0 and figures["cold_same_rho_p50_s"] > 0
+    assert figures["cold_same_rho_iterations_p50"] > 0
