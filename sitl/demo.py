@@ -60,6 +60,8 @@ class DemoRun:
 
     figures: dict[str, Any]
     topics: dict[str, Any] = field(default_factory=dict)
+    view: Any = None
+    """The :class:`tacflight.service.ground.GroundView` fed by the telemetry."""
     workdir: Path = Path()
     daemon_status: int | None = None
 
@@ -118,6 +120,9 @@ class _TelemetryWatch:
     def __init__(self, zenoh_port: int, vehicle_id: str) -> None:
         import zenoh
 
+        from tacflight.service.ground import GroundView
+        from tacflight.service.zenoh_io import TELEMETRY_TOPICS
+
         cfg = zenoh.Config()
         cfg.insert_json5("mode", '"peer"')
         cfg.insert_json5("connect/endpoints", json.dumps([f"tcp/127.0.0.1:{zenoh_port}"]))
@@ -126,6 +131,8 @@ class _TelemetryWatch:
         self._session = zenoh.open(cfg)
         self.topics: dict[str, Any] = {}
         self.phases: list[str] = []
+        self.view = GroundView(vehicle_id)
+        """The ground station's view of the vehicle (what ``tacflight ground`` shows)."""
         self._lock = threading.Lock()
         prefix = f"tacflight/{vehicle_id}/"
 
@@ -133,6 +140,10 @@ class _TelemetryWatch:
             key = str(sample.key_expr)
             topic = key[len(prefix):] if key.startswith(prefix) else key
             raw = bytes(sample.payload.to_bytes())
+            try:
+                self.view.on_sample(key, raw)
+            except Exception:  # never into zenoh's thread
+                log.exception("ground view failed on a sample")
             try:
                 value: Any = json.loads(raw)
             except (ValueError, UnicodeDecodeError):
@@ -144,15 +155,19 @@ class _TelemetryWatch:
                     if not self.phases or self.phases[-1] != name:
                         self.phases.append(name)
 
-        self._sub = self._session.declare_subscriber(f"{prefix}**", on_sample)
+        # One subscriber per telemetry topic: the daemon's access control admits those (a
+        # subscription to tacflight/<id>/** would overlap the command key and be refused).
+        self._subs = [self._session.declare_subscriber(f"{prefix}{topic}", on_sample)
+                      for topic in TELEMETRY_TOPICS]
 
     def get(self, topic: str) -> Any:
         with self._lock:
             return self.topics.get(topic)
 
     def close(self) -> None:
-        with contextlib.suppress(Exception):
-            self._sub.undeclare()
+        for sub in self._subs:
+            with contextlib.suppress(Exception):
+                sub.undeclare()
         with contextlib.suppress(Exception):
             self._session.close()
 
@@ -302,7 +317,7 @@ def run_demo(world_name: str | None = None, preset: str = "tactical-greedy", *,
     health = topics.get("health")
     if isinstance(health, dict) and isinstance(health.get("counters"), dict):
         figures["daemon_health"] = health["counters"].get("daemon", {})
-    return DemoRun(figures, topics, work, status)
+    return DemoRun(figures, topics, watch.view if watch is not None else None, work, status)
 
 
 def _run(args: argparse.Namespace) -> int:

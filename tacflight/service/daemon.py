@@ -298,6 +298,9 @@ class FlightDaemon:
         if pending:
             log.warning("%d tasks did not stop within %.1f s", len(pending), deadline)
         self._worker.stop(0.5)
+        if self._telemetry is not None:  # the ground station sees how it ended
+            with contextlib.suppress(Exception):
+                self._telemetry.publish_phase(self.phase.value, "daemon stopped")
         for closer in (self._cmd_sub, self._depth, self._telemetry, self._liveliness):
             with contextlib.suppress(Exception):
                 if closer is not None:

@@ -281,3 +281,9 @@ def test_demo_flies_the_test_room_to_landing_and_the_ground_sees_it(tmp_path):
         assert topic in result.topics, (topic, sorted(result.topics))
     assert result.topics["phase"]["phase"] == "landed"
     assert result.topics["coverage"]["explored_voxels"] > 1000
+    # ... and the ground station's view (what 'tacflight ground' shows) followed it.
+    view = result.view.get("demo")
+    assert view is not None and view.phase in ("land", "landed")
+    assert len(view.trail) > 20
+    assert view.map is not None
+    assert np.count_nonzero(view.map.state) >= 0.9 * result.topics["coverage"]["explored_voxels"]
