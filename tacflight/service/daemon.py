@@ -91,6 +91,9 @@ _FLYING = frozenset({MissionPhase.TAKEOFF, MissionPhase.EXPLORE, MissionPhase.RE
                      MissionPhase.HOLD, MissionPhase.PAUSED})
 """Phases in which the daemon is flying the vehicle (offboard / guided)."""
 
+RESUME_MAX_AGE_S = 120.0
+"""A restarted daemon resumes a mission only from a checkpoint at most this old [s, wall]."""
+
 FLIGHT_REPORT_PERIOD_S = 10.0
 """Period [s, wall] of the one-line flight report in the log."""
 
@@ -482,7 +485,15 @@ class FlightDaemon:
             phase = Phase(ckpt.mission.phase)
         except ValueError:
             phase = Phase.EXPLORE
-        if phase is Phase.DONE:
+        age = time.time() - ckpt.mission.written_unix_s
+        if phase is Phase.DONE or ckpt.mission.mission not in {p.value for p in _FLYING}:
+            log.info("checkpoint %s is of a finished mission: not resuming", path)
+            return False
+        if not 0.0 <= age <= RESUME_MAX_AGE_S:
+            # The vehicle flies, but not (recently) under us: a pilot's flight is not ours
+            # to take over.
+            log.warning("checkpoint %s is %.0f s old (> %.0f s): not taking over a vehicle "
+                        "that flies without us", path, age, RESUME_MAX_AGE_S)
             return False
         await self._worker.submit(guidance.restore, ckpt.state, phase, ckpt.mission.events)
         self.guidance = guidance
