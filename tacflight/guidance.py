@@ -220,9 +220,9 @@ class Guidance:
 
         Explored voxels get the clamped log-odds on their side (as :func:`load_map`); the
         planner sees the whole map at the next replanning tick. A mission that was taking
-        off or holding resumes exploring (the vehicle is in the air), one that was returning
-        returns, one that was landing lands. Raises ``ValueError`` for a grid of the wrong
-        shape or values.
+        off finishes its take-off and scan from where the vehicle is, one that was holding
+        resumes exploring, one that was returning returns, one that was landing lands.
+        Raises ``ValueError`` for a grid of the wrong shape or values.
         """
         grid = np.asarray(state_grid)
         if grid.shape != self.map.shape:
@@ -241,7 +241,14 @@ class Guidance:
             self._pending_o.append(np.concatenate(changed))
         if events:
             self.events.update({k: float(v) for k, v in events.items()})
-        if phase in (Phase.TAKEOFF, Phase.HOLD):
+        if phase is Phase.TAKEOFF:
+            # Finish the take-off and its scan from where the vehicle is: the scan maps what a
+            # forward camera cannot see while flying (a ceiling beam just above the flight band).
+            self.phase = Phase.TAKEOFF
+            self._takeoff = {}
+            self._pending_phase = None
+            return
+        if phase is Phase.HOLD:
             phase = Phase.EXPLORE
         self._pending_phase = phase
         self.phase = phase if phase in (Phase.LAND, Phase.DONE) else Phase.HOLD
@@ -314,7 +321,7 @@ class Guidance:
         if not tk:
             yaw = state.euler_rad()[2]
             tk.update(t0=t, z0=float(pos[2]), yaw0=yaw, x=float(pos[0]), y=float(pos[1]))
-            self.events["takeoff"] = t
+            self.events.setdefault("takeoff", t)
         z_home = float(self.home_enu_m[2])
         z_sp = min(z_home, tk["z0"] + gp.takeoff_climb_speed_m_s * (t - tk["t0"]))
         vz = gp.takeoff_climb_speed_m_s if z_sp < z_home else 0.0
