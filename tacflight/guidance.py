@@ -443,8 +443,12 @@ class Guidance:
     def _replan_return(self, t: float, state: VehicleState, pos: np.ndarray) -> None:
         gp = self.params
         speed = float(np.linalg.norm(state.vel_enu_m_s))
-        if (float(np.linalg.norm(pos - self.home_enu_m)) < gp.home_tolerance_m
-                and speed < 0.3):
+        dist = float(np.linalg.norm(pos - self.home_enu_m))
+        # Home reached: within the tolerance, or stopped near it at the end of the path home
+        # (the path ends at the home voxel's centre, which may lie half a voxel from the home
+        # point; a vehicle that settles just outside the tolerance must not circle forever).
+        if speed < 0.3 and (dist < gp.home_tolerance_m or (
+                dist < 2.0 * gp.home_tolerance_m and self._path_done(t, pos))):
             self.phase = Phase.LAND
             self._clear_path()
             return
