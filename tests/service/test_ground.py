@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import argparse
 import io
-import socket
 import threading
 import time
 from collections.abc import Callable, Iterator
@@ -18,6 +17,7 @@ from typing import Any
 import numpy as np
 import pytest
 
+from sitl.demo import free_port
 from tacflight.mapping.grid import VoxelGrid
 from tacflight.messages import VehicleState, quat_from_euler
 from tacflight.service import ground as gs
@@ -25,12 +25,6 @@ from tacflight.service import zenoh_io as zi
 from tacflight.service.zenoh_io import ZenohParams
 
 GRID = VoxelGrid((0.0, 0.0, 0.0), 0.5, (12, 8, 4))
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def wait_until(pred: Callable[[], bool], timeout: float = 5.0) -> bool:

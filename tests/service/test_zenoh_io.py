@@ -12,7 +12,6 @@ import json
 import os
 import re
 import shutil
-import socket
 import subprocess
 import threading
 import time
@@ -27,6 +26,7 @@ import zenoh
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from sitl.demo import free_port
 from tacflight import wire
 from tacflight.mapping.grid import VoxelGrid
 from tacflight.messages import DepthFrame, VehicleState, quat_from_euler
@@ -35,12 +35,6 @@ from tacflight.service import zenoh_io as zi
 from tacflight.service.zenoh_io import ZenohParams
 
 VID = "uav1"
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def wait_until(pred: Callable[[], bool], timeout: float = 5.0) -> bool:
