@@ -302,6 +302,7 @@ def run_demo(world_name: str | None = None, preset: str = "tactical-greedy", *,
         t_covered_s=events.get("covered"), t_end_s=t_end))
     figures.update({
         "collisions": record["collisions"],
+        "collision_log": record.get("collision_log", []),
         "landed": bool(record["landed"] and not record["armed"] and status == 0),
         "landing_error_m": float(np.linalg.norm(track.positions_enu_m[-1, :2] -
                                                 np.asarray(world.start_m[:2])))

@@ -396,7 +396,8 @@ class SitlServer:
     def record(self) -> dict[str, Any]:
         """The ground truth of the run so far, JSON-ready: ``world``, the true track
         (``times_s``, ``positions_enu_m`` in world ENU at :data:`RECORD_RATE_HZ`), the boot
-        pose (``origin_enu_m``: the local NED origin), ``collisions``, ``landed``, ``armed``
+        pose (``origin_enu_m``: the local NED origin), ``collisions`` and ``collision_log``
+        (each contact's time, position, kind, distance and speed), ``landed``, ``armed``
         and the run statistics."""
         quad = self.quad
         return {
@@ -405,6 +406,11 @@ class SitlServer:
             "times_s": list(self.track_times_s),
             "positions_enu_m": [list(p) for p in self.track_positions_m],
             "collisions": int(quad.collisions),
+            "collision_log": [
+                {"time_s": float(e.time_s), "position_enu_m": [float(v) for v in e.position_enu_m],
+                 "kind": e.kind, "distance_m": float(e.distance_m),
+                 "speed_m_s": float(e.speed_m_s)}
+                for e in quad.collision_log],
             "landed": bool(quad.landed),
             "armed": bool(quad.armed),
             "sim_time_s": float(quad.time_s),
