@@ -83,6 +83,32 @@ def check_vector(name: str, value: tuple[float, ...], n: int) -> None:
         _fail(name, f"must be {n} finite numbers, got {value!r}")
 
 
+MAX_INT32 = 2**31 - 1
+"""Upper bound of integer parameters that reach C code (a C ``int``) or count voxels (a map
+has fewer than 2^31)."""
+
+MAX_IMAGE_SIDE_PX = 4096
+"""Upper bound of ``camera.width_px`` and ``camera.height_px`` (as :mod:`tacflight.wire`)."""
+
+MAX_ATTEMPTS = 1000
+"""Upper bound of the retry and attempt counts (``exploration.max_stalled_attempts``,
+``guidance.max_goal_retries``)."""
+
+MAX_STEPS_PER_STRIDE = 1000
+"""Upper bound of ``trajectory.steps_per_stride``."""
+
+MAX_PATH_STRIDE = 100
+"""Upper bound of ``trajectory.path_stride``."""
+
+MAX_HORIZON_STEPS = 10_000
+"""Upper bound of the MPC horizon n_t ν_s (the QP grows linearly with it: some 20 variables
+and 60 constraints a step)."""
+
+MAX_OSQP_ITER = 1_000_000
+"""Upper bound of ``trajectory.osqp_max_iter`` (OSQP takes a C int; a million iterations is
+already minutes of one solve)."""
+
+
 # --------------------------------------------------------------------------------------------
 # Mapping and camera (paper II-A)
 # --------------------------------------------------------------------------------------------
@@ -166,9 +192,10 @@ class CameraParams:
     """
 
     width_px: int = 160
-    """Image width [px]. Default 160."""
+    """Image width [px]. Integer in [1, 4096] (4096² pixels is already 16 M rays a frame).
+    Default 160."""
     height_px: int = 120
-    """Image height [px]. Default 120."""
+    """Image height [px]. Integer in [1, 4096]. Default 120."""
     hfov_deg: float = 90.0
     """Horizontal field of view [deg], in (0, 170). Default 90 (a RealSense D435 has 87)."""
     max_range_m: float = 8.0
@@ -183,9 +210,7 @@ class CameraParams:
 
     def __post_init__(self) -> None:
         for name in ("width_px", "height_px"):
-            value = getattr(self, name)
-            if not (isinstance(value, int) and 1 <= value <= 8192):
-                _fail(f"camera.{name}", f"must be an integer in [1, 8192], got {value!r}")
+            _check_int(f"camera.{name}", getattr(self, name), 1, MAX_IMAGE_SIDE_PX)
         check_range("camera.hfov_deg", self.hfov_deg, 0.0, 170.0, lo_open=True, hi_open=True)
         check_positive("camera.max_range_m", self.max_range_m)
         check_range("camera.min_range_m", self.min_range_m, 0.0, self.max_range_m, hi_open=True)
@@ -237,8 +262,8 @@ class ExplorationParams:
     """μ3: a partition is split only while half its smallest edge is >= μ3 [m]. > 0.
     Default 0.4 (two voxels of 0.2 m)."""
     split_min_explored_voxels: int = 50
-    """μ4: a partition is split if it holds >= μ4 explored voxels (or see μ5). Integer >= 0.
-    Default 50."""
+    """μ4: a partition is split if it holds >= μ4 explored voxels (or see μ5). Integer in
+    [0, 2^31 - 1] (a map has fewer voxels). Default 50."""
     split_min_occupied_ratio: float = 0.05
     """μ5: ... or if its ratio of voxels in O is >= μ5. In (0, 1). Default 0.05."""
     heading_weight: float = 1.0
@@ -249,23 +274,25 @@ class ExplorationParams:
     distance alone. Default 1."""
     min_progress_voxels: int = 1
     """A goal attempt that ends with fewer than this many newly explored voxels in its
-    partition counts as stalled. Integer >= 1. Default 1."""
+    partition counts as stalled. Integer in [1, 2^31 - 1]. Default 1."""
     max_stalled_attempts: int = 2
     """After this many stalled attempts on the same partition its unexplored voxels are retired
     (counted as explored from then on), so hidden volumes such as the inside of a solid
-    obstacle cannot keep the mission going forever. Integer >= 1. Default 2."""
+    obstacle cannot keep the mission going forever. Integer in [1, 1000]. Default 2."""
 
     def __post_init__(self) -> None:
         check_range("exploration.coverage_ratio", self.coverage_ratio, 0.0, 1.0,
                     lo_open=True, hi_open=True)
         check_range("exploration.proximity_weight", self.proximity_weight, 0.0, 1.0)
         check_positive("exploration.min_half_edge_m", self.min_half_edge_m)
-        _check_int("exploration.split_min_explored_voxels", self.split_min_explored_voxels, 0)
+        _check_int("exploration.split_min_explored_voxels", self.split_min_explored_voxels, 0,
+                   MAX_INT32)
         check_range("exploration.split_min_occupied_ratio", self.split_min_occupied_ratio,
                     0.0, 1.0, lo_open=True, hi_open=True)
         check_nonnegative("exploration.heading_weight", self.heading_weight)
-        _check_int("exploration.min_progress_voxels", self.min_progress_voxels, 1)
-        _check_int("exploration.max_stalled_attempts", self.max_stalled_attempts, 1)
+        _check_int("exploration.min_progress_voxels", self.min_progress_voxels, 1, MAX_INT32)
+        _check_int("exploration.max_stalled_attempts", self.max_stalled_attempts, 1,
+                   MAX_ATTEMPTS)
 
 
 @dataclass(frozen=True)
@@ -295,7 +322,8 @@ class PlanningParams:
     Default false."""
     max_expansions: int = 2_000_000
     """Expansion budget of one planning call; beyond it the call raises ``PlanTimeout``
-    (the search keeps its state and resumes on the next call). Integer >= 1. Default 2e6."""
+    (the search keeps its state and resumes on the next call). Integer in [1, 2^31 - 1].
+    Default 2e6."""
     max_waypoint_spacing_m: float = 1.0
     """Longest segment between consecutive output waypoints [m]: collinear runs are pruned to
     their end points, then segments longer than this are split evenly (on the same line, so
@@ -314,7 +342,7 @@ class PlanningParams:
         if not isinstance(self.shelter_min_is_hard, bool):
             _fail("planning.shelter_min_is_hard",
                   f"must be true or false, got {self.shelter_min_is_hard!r}")
-        _check_int("planning.max_expansions", self.max_expansions, 1)
+        _check_int("planning.max_expansions", self.max_expansions, 1, MAX_INT32)
         check_nonnegative("planning.max_waypoint_spacing_m", self.max_waypoint_spacing_m)
 
     @property
@@ -328,10 +356,14 @@ class PlanningParams:
         return clearance
 
 
-def _check_int(name: str, value: int, lo: int) -> None:
-    """Raise ``ValueError`` naming ``name`` unless ``value`` is an integer >= ``lo``."""
-    if isinstance(value, bool) or not isinstance(value, int) or value < lo:
-        _fail(name, f"must be an integer >= {lo}, got {value!r}")
+def _check_int(name: str, value: int, lo: int, hi: int | None = None) -> None:
+    """Raise ``ValueError`` naming ``name`` unless ``value`` is an integer (not a bool) in
+    [``lo``, ``hi``] (``hi`` ``None``: no upper bound)."""
+    if isinstance(value, bool) or not isinstance(value, int) or value < lo or (
+            hi is not None and value > hi):
+        if hi is None:
+            _fail(name, f"must be an integer >= {lo}, got {value!r}")
+        _fail(name, f"must be an integer in [{lo}, {hi}], got {value!r}")
 
 
 # --------------------------------------------------------------------------------------------
@@ -387,10 +419,10 @@ class TrajectoryParams:
     """ΔT: the MPC's time step [s], (13). > 0. Default 0.1."""
     steps_per_stride: int = 10
     """n_t: steps per path stride, the time n_t ΔT allotted to fly from one waypoint to the next
-    (paper III-A). Integer >= 1. Default 10 (1 s a waypoint)."""
+    (paper III-A). Integer in [1, 1000], and n_t ν_s <= 10000. Default 10 (1 s a waypoint)."""
     path_stride: int = 3
     """ν_s: number of waypoints the horizon spans; the boundary conditions of III-E hold at the
-    ν_s-th waypoint ahead. Integer >= 1. Default 3."""
+    ν_s-th waypoint ahead. Integer in [1, 100], and n_t ν_s <= 10000. Default 3."""
     replan_steps: int = 1
     """The MPC is re-solved every ``replan_steps`` steps (replanning period replan_steps·ΔT),
     each time from the state reached and with weights re-evaluated (paper III-F). Integer in
@@ -506,7 +538,8 @@ class TrajectoryParams:
     """n_coll of (17): the half-spaces of a path segment's corridor have fixed outward normals,
     the ``corridor_directions`` unit vectors of {-1, 0, 1}³: 6 (faces), 14 (faces and corners),
     18 (faces and edges) or 26 (all). Fixed normals keep the QP's constraint matrix constant
-    (only its bounds change), see :mod:`tacflight.trajectory.corridor`. Default 26."""
+    (only its bounds change), see :mod:`tacflight.trajectory.corridor`. An integer, one of
+    6, 14, 18, 26. Default 26."""
     collision_radius_m: float = 0.35
     """Distance [m] the trajectory keeps from every obstacle point (the centre of a voxel in
     O): the vehicle's radius plus half a voxel (0.25 + 0.1, the planner's clearance). > 0.
@@ -522,7 +555,8 @@ class TrajectoryParams:
     osqp_eps_rel: float = 1e-4
     """OSQP's relative tolerance. > 0. Default 1e-4."""
     osqp_max_iter: int = 4000
-    """OSQP's iteration limit; reaching it raises ``MpcInfeasible``. Integer >= 1. Default 4000."""
+    """OSQP's iteration limit; reaching it raises ``MpcInfeasible``. Integer in [1, 10^6] (OSQP
+    takes a C int). Default 4000."""
     weight_update_tolerance: float = 0.1
     """The time-varying weights of (20)-(23) (g_barrier⁻¹ and the blend of (22)) are evaluated
     every solve, but handed to OSQP (which then refactors its KKT matrix) only when one of them
@@ -533,9 +567,13 @@ class TrajectoryParams:
     def __post_init__(self) -> None:
         p = "trajectory"
         check_positive(f"{p}.dt_s", self.dt_s)
-        _check_int(f"{p}.steps_per_stride", self.steps_per_stride, 1)
-        _check_int(f"{p}.path_stride", self.path_stride, 1)
-        _check_int(f"{p}.replan_steps", self.replan_steps, 1)
+        _check_int(f"{p}.steps_per_stride", self.steps_per_stride, 1, MAX_STEPS_PER_STRIDE)
+        _check_int(f"{p}.path_stride", self.path_stride, 1, MAX_PATH_STRIDE)
+        if self.horizon_steps > MAX_HORIZON_STEPS:
+            _fail(f"{p}.path_stride", f"times {p}.steps_per_stride (the horizon n_t ν_s) must "
+                                      f"be <= {MAX_HORIZON_STEPS}, got {self.path_stride} x "
+                                      f"{self.steps_per_stride} = {self.horizon_steps}")
+        _check_int(f"{p}.replan_steps", self.replan_steps, 1, MAX_HORIZON_STEPS)
         if self.replan_steps > self.horizon_steps:
             _fail(f"{p}.replan_steps", f"must be <= the horizon n_t ν_s = {self.horizon_steps}, "
                                        f"got {self.replan_steps}")
@@ -584,7 +622,8 @@ class TrajectoryParams:
             _fail(f"{p}.envelope_constraints",
                   f"must be true or false, got {self.envelope_constraints!r}")
         check_range(f"{p}.thrust_margin_fraction", self.thrust_margin_fraction, 0.0, 0.4)
-        if self.corridor_directions not in (6, 14, 18, 26):
+        if isinstance(self.corridor_directions, bool) or not isinstance(
+                self.corridor_directions, int) or self.corridor_directions not in (6, 14, 18, 26):
             _fail(f"{p}.corridor_directions", f"must be 6, 14, 18 or 26, got "
                                               f"{self.corridor_directions!r}")
         check_positive(f"{p}.collision_radius_m", self.collision_radius_m)
@@ -595,7 +634,7 @@ class TrajectoryParams:
                                                 f"{self.corridor_half_width_m!r}")
         check_positive(f"{p}.osqp_eps_abs", self.osqp_eps_abs)
         check_positive(f"{p}.osqp_eps_rel", self.osqp_eps_rel)
-        _check_int(f"{p}.osqp_max_iter", self.osqp_max_iter, 1)
+        _check_int(f"{p}.osqp_max_iter", self.osqp_max_iter, 1, MAX_OSQP_ITER)
         check_nonnegative(f"{p}.weight_update_tolerance", self.weight_update_tolerance)
 
     @property
@@ -769,7 +808,7 @@ class GuidanceParams:
     selected). > 0. Default 60."""
     max_goal_retries: int = 8
     """New goals tried in one replanning tick after ``GoalUnreachable`` before waiting for
-    the next tick. Integer >= 1. Default 8."""
+    the next tick. Integer in [1, 1000]. Default 8."""
     state_reset_distance_m: float = 0.5
     """The MPC starts each solve from its own previous solution (a smooth reference) unless
     that is farther than this [m] from the measured position; then from the measured state.
@@ -799,7 +838,7 @@ class GuidanceParams:
             check_positive(f"{p}.{name}", getattr(self, name))
         check_nonnegative(f"{p}.initial_scan_rad", self.initial_scan_rad)
         check_nonnegative(f"{p}.planning_margin_m", self.planning_margin_m)
-        _check_int(f"{p}.max_goal_retries", self.max_goal_retries, 1)
+        _check_int(f"{p}.max_goal_retries", self.max_goal_retries, 1, MAX_ATTEMPTS)
 
 
 # --------------------------------------------------------------------------------------------

@@ -4,21 +4,21 @@ A depth camera (the SITL's renderer, or a real camera driver) publishes one mess
 the zenoh key ``tacflight/<vehicle-id>/camera/depth``; the daemon decodes it with
 :func:`decode_depth_frame`. Pure: numpy and the standard library only, no clocks, no I/O.
 
-Version 1 layout (all little-endian; a 152-byte header, then the payload)::
+Version 2 layout (all little-endian; a 160-byte header, then the payload)::
 
     offset size type     field
        0    4  bytes    magic, b"TFDF"
-       4    2  uint16   version (1)
-       6    2  uint16   header_size: offset of the payload (152 in version 1; a reader skips
-                        any bytes between 152 and header_size, room for compatible additions)
+       4    2  uint16   version (2; 1 for the older layout below)
+       6    2  uint16   header_size: offset of the payload (160 in version 2; a reader skips
+                        any bytes between 160 and header_size, room for compatible additions)
        8    4  uint32   payload_size [bytes] = width * height * bytes per pixel
       12    4  uint32   payload_crc32: zlib.crc32 of the payload
       16    4  uint32   sequence: frame counter of the publisher (wraps at 2^32)
       20    4  uint32   flags: reserved, written as 0, ignored by readers
       24    8  uint64   stamp_us: capture time on the vehicle's clock [µs since boot], the clock
                         of MAVLink's time_boot_ms (time_boot_ms = stamp_us // 1000)
-      32    2  uint16   width [px]
-      34    2  uint16   height [px]
+      32    2  uint16   width [px], 1 .. 4096 (:data:`MAX_SIDE_PX`)
+      34    2  uint16   height [px], 1 .. 4096
       36    1  uint8    dtype: 1 = float32 metres, 2 = uint16 in units of depth_scale_m
       37    3  -        reserved, 0
       40    8  float64  fx [px]    focal lengths and principal point of the pinhole model:
@@ -32,7 +32,24 @@ Version 1 layout (all little-endian; a 152-byte header, then the payload)::
                         the body frame (x forward, y left, z up)
      120   32  float64  camera-to-body rotation, unit quaternion (w, x, y, z): rotates camera
                         axes into body axes
-     152    -  payload  height rows of width pixels, row 0 the top of the image, row-major
+     152    4  uint32   header_crc32: zlib.crc32 of the header bytes 0 .. header_size - 1 with
+                        these four bytes taken as 0 (so it covers any skipped additions too)
+     156    4  -        reserved: written as 0, ignored by readers (but covered by the header
+                        CRC); they keep the payload 8-byte aligned
+     160    -  payload  height rows of width pixels, row 0 the top of the image, row-major
+
+Why a new 4-byte field at 152 rather than reusing an existing one: the 3 reserved bytes at 37
+cannot hold a CRC-32, and ``flags`` stays free for its purpose; appending keeps every version-1
+offset unchanged, so only the CRC and the payload offset differ. The payload keeps its own CRC
+(payload_crc32), so a reader can tell a corrupted header from a corrupted payload.
+
+Version 1 (still read, no longer written by default): the same layout up to offset 152, where
+the payload starts (header_size 152; a reader skips bytes between 152 and header_size). It has
+no header_crc32: only the payload is checked, so a flipped bit in the intrinsics, range limits,
+extrinsics, stamp or sequence of a version-1 frame decodes as a valid but wrong frame (only the
+sanity checks of the values can catch it). Versions 1 and 2 differ in two bits, so one flipped
+bit cannot turn a version-2 frame into an unchecked version-1 one (a whole byte overwritten
+with 1 can: the frame is then as unchecked as any version-1 frame).
 
 The camera frame is tacflight's (DESIGN.md): x along the optical axis, y left, z up, so the
 identity rotation is a camera looking along body x. A driver whose extrinsics are given for the
@@ -44,8 +61,11 @@ NaN means no return within max_range_m, 0 means no data (too close, invalid); a 
 +inf as no return and negative values as no data. uint16: 0 means no data, 65535 no return,
 any other value v is v * depth_scale_m metres.
 
-Version policy: a change a version-1 reader could misread gets a new version number; a reader
-rejects versions it does not know with a ``ValueError`` naming both.
+Version policy: a change a reader of an earlier version could misread gets a new version
+number (version 2 added the header CRC and moved the payload); an addition a reader can skip
+(new header bytes before header_size) does not. :func:`encode_depth_frame` writes version 2 by
+default (``version=1`` for a reader that only knows version 1); :func:`decode_depth_frame` reads
+both, and rejects any other version with a ``ValueError`` naming it and the versions it reads.
 """
 
 from __future__ import annotations
@@ -58,13 +78,16 @@ from dataclasses import dataclass
 import numpy as np
 
 from tacflight.messages import DepthFrame
-from tacflight.params import CameraParams
+from tacflight.params import MAX_IMAGE_SIDE_PX, CameraParams
 
 MAGIC = b"TFDF"
 """The first four bytes of every depth-frame message."""
 
-VERSION = 1
-"""The version this module writes and the only one it reads."""
+VERSION = 2
+"""The version this module writes by default."""
+
+VERSIONS = (1, 2)
+"""The versions this module reads (and can write)."""
 
 DTYPE_FLOAT32 = 1
 """Pixel encoding: float32 metres."""
@@ -75,12 +98,25 @@ DTYPE_UINT16 = 2
 UINT16_NO_RETURN = 0xFFFF
 """The uint16 value of a pixel with no return within range."""
 
-MAX_SIDE_PX = 8192
-"""Largest width or height accepted [px] (as :class:`tacflight.params.CameraParams`)."""
+MAX_SIDE_PX = MAX_IMAGE_SIDE_PX
+"""Largest width or height accepted [px] (4096, as :class:`tacflight.params.CameraParams`)."""
 
-_HEADER = struct.Struct("<4sHHIIIIQHHB3x14d")
-HEADER_SIZE = _HEADER.size
+_HEADER_V1 = struct.Struct("<4sHHIIIIQHHB3x14d")
+HEADER_SIZE_V1 = _HEADER_V1.size
 """Size of the version-1 header [bytes] (152)."""
+
+HEADER_CRC_OFFSET = HEADER_SIZE_V1
+"""Offset of the version-2 header_crc32 [bytes] (152)."""
+
+_HEADER_CRC = struct.Struct("<I4x")
+HEADER_SIZE_V2 = HEADER_SIZE_V1 + _HEADER_CRC.size
+"""Size of the version-2 header [bytes] (160)."""
+
+HEADER_SIZE = HEADER_SIZE_V2
+"""Size of the header this module writes by default (version 2) [bytes] (160)."""
+
+_KNOWN_HEADER_SIZE = {1: HEADER_SIZE_V1, 2: HEADER_SIZE_V2}
+_ZERO_CRC = bytes(4)
 
 _PREFIX = struct.Struct("<4sH")
 _ITEMSIZE = {DTYPE_FLOAT32: 4, DTYPE_UINT16: 2}
@@ -226,22 +262,35 @@ def _unit_quat(name: str, value: np.ndarray) -> np.ndarray:
     q = np.asarray(value, dtype=float).reshape(-1)
     if q.shape != (4,) or not np.all(np.isfinite(q)):
         raise ValueError(f"{name} must be 4 finite numbers (w, x, y, z), got {value!r}")
-    norm = float(np.linalg.norm(q))
+    with np.errstate(over="ignore"):  # entries near 1e308: the norm is inf, rejected below
+        norm = float(np.linalg.norm(q))
     if abs(norm - 1.0) > _QUAT_NORM_TOL:
         raise ValueError(f"{name} must be a unit quaternion, its norm is {norm:.6f}")
     return q / norm
 
 
+def header_crc32(header: bytes | bytearray | memoryview) -> int:
+    """The version-2 header_crc32 of ``header`` (the bytes from the magic up to header_size):
+    zlib.crc32 with the four CRC bytes at :data:`HEADER_CRC_OFFSET` taken as 0."""
+    crc = zlib.crc32(header[:HEADER_CRC_OFFSET])
+    crc = zlib.crc32(_ZERO_CRC, crc)
+    return zlib.crc32(header[HEADER_CRC_OFFSET + 4:], crc)
+
+
 def encode_depth_frame(message: DepthFrameMessage, *, dtype: int = DTYPE_FLOAT32,
-                       depth_scale_m: float = 0.001) -> bytes:
-    """Serialize ``message`` as a version-1 depth-frame message (module docstring).
+                       depth_scale_m: float = 0.001, version: int = VERSION) -> bytes:
+    """Serialize ``message`` as a depth-frame message (module docstring), version 2 by default.
 
     ``dtype``: :data:`DTYPE_FLOAT32` (default, lossless) or :data:`DTYPE_UINT16` (half the
     size, quantized to ``depth_scale_m`` [m], default 1 mm; depths that do not fit are sent as
-    no return). Raises ``ValueError`` naming the field for a depth image whose shape does not
-    match the intrinsics, a stamp or sequence out of range, a non-unit quaternion or
-    non-finite translation, an unknown dtype or a bad scale.
+    no return). ``version``: 2 (default, header CRC) or 1 (no header CRC, for readers that only
+    know version 1). Raises ``ValueError`` naming the field for a depth image whose shape does
+    not match the intrinsics, a stamp or sequence out of range, a non-unit quaternion or
+    non-finite translation, an unknown dtype, a bad scale or an unknown version.
     """
+    if isinstance(version, bool) or not isinstance(version, int | np.integer) or \
+            version not in VERSIONS:
+        raise ValueError(f"version must be one of {VERSIONS}, got {version!r}")
     k = message.intrinsics
     depth = np.asarray(message.depth_m)
     if depth.shape != (k.height_px, k.width_px):
@@ -277,21 +326,27 @@ def encode_depth_frame(message: DepthFrameMessage, *, dtype: int = DTYPE_FLOAT32
     else:
         raise ValueError(f"dtype must be {DTYPE_FLOAT32} (float32) or {DTYPE_UINT16} (uint16), "
                          f"got {dtype!r}")
-    header = _HEADER.pack(
-        MAGIC, VERSION, HEADER_SIZE, len(payload), zlib.crc32(payload), sequence, 0, int(stamp),
+    header_size = _KNOWN_HEADER_SIZE[version]
+    header = _HEADER_V1.pack(
+        MAGIC, version, header_size, len(payload), zlib.crc32(payload), sequence, 0, int(stamp),
         k.width_px, k.height_px, dtype,
         float(k.fx_px), float(k.fy_px), float(k.cx_px), float(k.cy_px),
         float(k.min_range_m), float(k.max_range_m), scale, *t.tolist(), *q.tolist())
+    if version >= 2:
+        header += _HEADER_CRC.pack(0)
+        header = header[:HEADER_CRC_OFFSET] + struct.pack("<I", header_crc32(header)) + \
+            header[HEADER_CRC_OFFSET + 4:]
     return header + payload
 
 
 def decode_depth_frame(data: bytes | bytearray | memoryview) -> DepthFrameMessage:
     """Parse a depth-frame message (module docstring) into a :class:`DepthFrameMessage`.
 
-    Raises ``ValueError`` with the reason for anything that is not a well-formed version-1
-    message: too short, wrong magic, an unknown version, a header or payload size that does
-    not add up, a CRC mismatch, an unknown dtype, bad intrinsics or a non-unit quaternion.
-    The depth image is a fresh float32 array (NaN = no return, 0 = no data).
+    Reads versions 1 and 2. Raises ``ValueError`` with the reason for anything that is not a
+    well-formed message: too short, wrong magic, an unknown version, a header or payload size
+    that does not add up, a header CRC mismatch (version 2; version 1 has no header CRC), a
+    payload CRC mismatch, an unknown dtype, bad intrinsics or a non-unit quaternion. The depth
+    image is a fresh float32 array (NaN = no return, 0 = no data).
     """
     buf = memoryview(data)
     if buf.format != "B" or buf.ndim != 1:
@@ -301,21 +356,26 @@ def decode_depth_frame(data: bytes | bytearray | memoryview) -> DepthFrameMessag
     magic, version = _PREFIX.unpack_from(buf, 0)
     if magic != MAGIC:
         raise ValueError(f"not a depth frame: magic {bytes(magic)!r}, expected {MAGIC!r}")
-    if version != VERSION:
+    if version not in VERSIONS:
         raise ValueError(f"unsupported depth-frame wire version {version} (this decoder reads "
-                         f"version {VERSION})")
-    if len(buf) < HEADER_SIZE:
-        raise ValueError(f"depth frame truncated: {len(buf)} bytes, the header needs "
-                         f"{HEADER_SIZE}")
+                         f"versions {' and '.join(str(v) for v in VERSIONS)})")
+    known_size = _KNOWN_HEADER_SIZE[version]
+    if len(buf) < known_size:
+        raise ValueError(f"depth frame truncated: {len(buf)} bytes, the version-{version} "
+                         f"header needs {known_size}")
     (_, _, header_size, payload_size, crc, sequence, _flags, stamp_us, width, height, dtype,
      fx, fy, cx, cy, min_range, max_range, scale, tx, ty, tz, qw, qx, qy, qz) = \
-        _HEADER.unpack_from(buf, 0)
-    if header_size < HEADER_SIZE:
-        raise ValueError(f"depth frame header_size {header_size} is below the version-1 "
-                         f"header's {HEADER_SIZE}")
+        _HEADER_V1.unpack_from(buf, 0)
+    if header_size < known_size:
+        raise ValueError(f"depth frame header_size {header_size} is below the version-{version} "
+                         f"header's {known_size}")
     if len(buf) < header_size:
         raise ValueError(f"depth frame truncated: {len(buf)} bytes, header_size says "
                          f"{header_size}")
+    if version >= 2:
+        (stored_header_crc,) = _HEADER_CRC.unpack_from(buf, HEADER_CRC_OFFSET)
+        if header_crc32(buf[:header_size]) != stored_header_crc:
+            raise ValueError("depth frame header CRC mismatch (corrupted header)")
     if len(buf) - header_size != payload_size:
         raise ValueError(f"depth frame payload is {len(buf) - header_size} bytes, payload_size "
                          f"says {payload_size} (truncated or padded)")
@@ -329,7 +389,7 @@ def decode_depth_frame(data: bytes | bytearray | memoryview) -> DepthFrameMessag
                          f"{height} pixels of dtype {dtype} ({expected} bytes)")
     payload = buf[header_size:]
     if zlib.crc32(payload) != crc:
-        raise ValueError("depth frame payload CRC mismatch (corrupted)")
+        raise ValueError("depth frame payload CRC mismatch (corrupted payload)")
     intrinsics = CameraIntrinsics(int(width), int(height), fx, fy, cx, cy, min_range, max_range)
     translation = np.array([tx, ty, tz])
     if not np.all(np.isfinite(translation)):

@@ -1,10 +1,18 @@
 """Parameters: defaults, TOML loading, and errors that name the field."""
 
+import typing
 from pathlib import Path
 
 import pytest
 
-from tacflight.params import CONFIG_DIR, CameraParams, Config, MapParams, load_config
+from tacflight.params import (
+    CONFIG_DIR,
+    CameraParams,
+    Config,
+    MapParams,
+    TrajectoryParams,
+    load_config,
+)
 
 
 def write(tmp_path: Path, name: str, text: str) -> Path:
@@ -104,3 +112,120 @@ def test_camera_intrinsics() -> None:
     assert camera.fx_px == pytest.approx(320.0)
     assert camera.cx_px == pytest.approx(319.5)
     assert camera.vfov_deg == pytest.approx(2 * 36.8698976, rel=1e-6)
+
+
+# --------------------------------------------------------------------------------------------
+# Integer fields: every one has an upper bound (issue #8)
+# --------------------------------------------------------------------------------------------
+
+SECTIONS = typing.get_type_hints(Config)
+
+INT_BOUNDS = {
+    "camera.width_px": 4096,
+    "camera.height_px": 4096,
+    "exploration.split_min_explored_voxels": 2**31 - 1,
+    "exploration.min_progress_voxels": 2**31 - 1,
+    "exploration.max_stalled_attempts": 1000,
+    "planning.max_expansions": 2**31 - 1,
+    "trajectory.steps_per_stride": 1000,
+    "trajectory.path_stride": 100,
+    "trajectory.replan_steps": None,  # <= the horizon n_t ν_s (30 by default)
+    "trajectory.corridor_directions": None,  # one of 6, 14, 18, 26
+    "trajectory.osqp_max_iter": 1_000_000,
+    "guidance.max_goal_retries": 1000,
+}
+"""Every integer field of :class:`Config` and its largest accepted value (None: a bound that
+depends on other fields, or a set of values)."""
+
+
+def _int_fields(cls: type) -> set[str]:
+    return {name for name, hint in typing.get_type_hints(cls).items() if hint is int}
+
+
+def _build(dotted: str, value: object) -> object:
+    section, name = dotted.split(".")
+    return SECTIONS[section](**{name: value})
+
+
+def test_every_integer_field_has_a_bound_under_test() -> None:
+    found = {f"{section}.{name}" for section, cls in SECTIONS.items()
+             for name in _int_fields(cls)}
+    assert found == set(INT_BOUNDS)
+
+
+TOO_LARGE = [(dotted, value) for dotted, bound in sorted(INT_BOUNDS.items())
+             for value in sorted({*([bound + 1] if bound is not None else []),
+                                  2**31, 2**40, 2**63 - 1})]
+
+
+@pytest.mark.parametrize(("dotted", "too_large"), TOO_LARGE)
+def test_a_too_large_integer_fails_naming_the_field(tmp_path: Path, dotted: str,
+                                                    too_large: int) -> None:
+    section, name = dotted.split(".")
+    pattern = rf"\b{dotted.replace('.', '[.]')}\b"
+    path = write(tmp_path, "big.toml", f"[{section}]\n{name} = {too_large}\n")
+    with pytest.raises(ValueError, match=pattern):
+        load_config(path)
+    with pytest.raises(ValueError, match=pattern):
+        _build(dotted, too_large)
+
+
+@pytest.mark.parametrize("dotted", sorted(k for k, v in INT_BOUNDS.items() if v is not None))
+def test_the_bound_itself_is_accepted(dotted: str) -> None:
+    params = _build(dotted, INT_BOUNDS[dotted])
+    assert getattr(params, dotted.split(".")[1]) == INT_BOUNDS[dotted]
+
+
+@pytest.mark.parametrize("dotted", sorted(INT_BOUNDS))
+@pytest.mark.parametrize("value", [True, False, 2.0, "8"])
+def test_an_integer_field_rejects_bools_floats_and_strings(tmp_path: Path, dotted: str,
+                                                          value: object) -> None:
+    pattern = rf"\b{dotted.replace('.', '[.]')}\b"
+    with pytest.raises(ValueError, match=pattern):
+        _build(dotted, value)
+    section, name = dotted.split(".")
+    text = {True: "true", False: "false", 2.0: "2.0", "8": '"8"'}[value]
+    with pytest.raises(ValueError, match=pattern):
+        load_config(write(tmp_path, "t.toml", f"[{section}]\n{name} = {text}\n"))
+
+
+def test_the_horizon_is_bounded_and_replan_steps_by_it() -> None:
+    assert TrajectoryParams(steps_per_stride=100, path_stride=100).horizon_steps == 10_000
+    with pytest.raises(ValueError, match=r"trajectory[.]path_stride .*10000"):
+        TrajectoryParams(steps_per_stride=1000, path_stride=11)
+    with pytest.raises(ValueError, match=r"trajectory[.]replan_steps"):
+        TrajectoryParams(replan_steps=31)
+    assert TrajectoryParams(replan_steps=30).replan_steps == 30
+
+
+def test_camera_bound_matches_the_wire_format() -> None:
+    from tacflight import wire
+
+    assert wire.MAX_SIDE_PX == 4096
+    CameraParams(width_px=wire.MAX_SIDE_PX, height_px=wire.MAX_SIDE_PX)
+    with pytest.raises(ValueError, match="camera.width_px"):
+        CameraParams(width_px=wire.MAX_SIDE_PX + 1)
+
+
+PRESET_FILES = sorted(p for p in CONFIG_DIR.rglob("*.toml")
+                      if not {"worlds", "service"} & set(p.relative_to(CONFIG_DIR).parts))
+
+
+def test_the_presets_are_found() -> None:
+    names = {p.relative_to(CONFIG_DIR).as_posix() for p in PRESET_FILES}
+    assert {"tactical-greedy.toml", "reckless-systematic.toml"} <= names
+
+
+@pytest.mark.parametrize("path", PRESET_FILES, ids=lambda p: p.relative_to(CONFIG_DIR).as_posix())
+def test_each_bundled_preset_loads_within_the_bounds(path: Path) -> None:
+    config = load_config(path)
+    assert config.camera.width_px <= 4096 and config.trajectory.osqp_max_iter <= 1_000_000
+
+
+def test_defaults_are_within_the_bounds() -> None:
+    config = Config()
+    for dotted, bound in INT_BOUNDS.items():
+        section, name = dotted.split(".")
+        value = getattr(getattr(config, section), name)
+        assert isinstance(value, int) and not isinstance(value, bool)
+        assert bound is None or value <= bound, dotted

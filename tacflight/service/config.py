@@ -34,6 +34,7 @@ from typing import Any
 
 from tacflight.params import (
     Config,
+    _check_int,
     check_positive,
     check_vector,
     from_table,
@@ -45,6 +46,11 @@ from tacflight.service.zenoh_io import ZenohParams
 DEFAULT_CONFIG_PATH = Path("/etc/tacflight/tacflight.toml")
 """Where ``tacflight run`` looks for its config when given none (falls back to the defaults
 if the file does not exist)."""
+
+
+MAX_PLANNER_FAILURES = 1000
+"""Upper bound of ``service.planner_failures_to_hold`` (50 s of failures in a row at the
+default 20 Hz guidance rate)."""
 
 
 def _check_key_segment(name: str, value: str) -> None:
@@ -91,7 +97,8 @@ class ServiceParams:
     """No fresh guidance output for this long [s] (a planner stuck or failing): failsafe.
     > 0. Default 2."""
     planner_failures_to_hold: int = 10
-    """MPC failures in a row after which the planner counts as failing. >= 1. Default 10."""
+    """MPC failures in a row after which the planner counts as failing. Integer in [1, 1000].
+    Default 10."""
     failsafe_land_after_s: float = 20.0
     """A failsafe hold that lasts this long [s] becomes a landing. > 0. Default 20."""
     arm_timeout_s: float = 120.0
@@ -133,9 +140,8 @@ class ServiceParams:
                              f"{self.setpoint_rate_hz!r}")
         if self.time_scale > 1000.0:
             raise ValueError(f"{p}.time_scale must be <= 1000, got {self.time_scale!r}")
-        if isinstance(self.planner_failures_to_hold, bool) or self.planner_failures_to_hold < 1:
-            raise ValueError(f"{p}.planner_failures_to_hold must be an integer >= 1, got "
-                             f"{self.planner_failures_to_hold!r}")
+        _check_int(f"{p}.planner_failures_to_hold", self.planner_failures_to_hold, 1,
+                   MAX_PLANNER_FAILURES)
         if not self.checkpoint_dir:
             raise ValueError(f"{p}.checkpoint_dir must not be empty")
         if not (self.map_min_m[2] < 0.0 < self.map_max_m[2]):
@@ -156,9 +162,11 @@ class MavlinkParams:
     sends to 14540), ``udpout://HOST:PORT``, ``tcp://HOST:PORT`` (ArduPilot SITL 5760) or
     ``serial:///dev/ttyACM0:921600``. Default udpin://127.0.0.1:14540."""
     system_id: int = 1
-    """Our MAVLink system id (a companion computer shares the vehicle's). 1-255. Default 1."""
+    """Our MAVLink system id (a companion computer shares the vehicle's). Integer in [1, 255]
+    (a uint8 on the wire). Default 1."""
     component_id: int = 191
-    """Our MAVLink component id (MAV_COMP_ID_ONBOARD_COMPUTER). 1-255. Default 191."""
+    """Our MAVLink component id (MAV_COMP_ID_ONBOARD_COMPUTER). Integer in [1, 255] (a uint8 on
+    the wire). Default 191."""
     signing_key_file: str = ""
     """File holding the 32-byte MAVLink 2 signing key as 64 hex digits (empty: no signing).
     Readable by the service only. Default empty."""
@@ -177,9 +185,7 @@ class MavlinkParams:
         except ValueError as exc:
             raise ValueError(f"{p}.url: {exc}") from None
         for name in ("system_id", "component_id"):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not 1 <= value <= 255:
-                raise ValueError(f"{p}.{name} must be an integer in [1, 255], got {value!r}")
+            _check_int(f"{p}.{name}", getattr(self, name), 1, 255)
         if self.signing_key_file and self.signing_key_hex:
             raise ValueError(f"{p}.signing_key_file and {p}.signing_key_hex are exclusive")
         if self.signing_key_hex:

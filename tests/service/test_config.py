@@ -77,3 +77,61 @@ def test_run_fails_at_start_up_with_the_field_name(tmp_path):
     ok = subprocess.run([sys.executable, "-m", "tacflight.cli", "run", "--check", "--config",
                          str(SHIPPED)], capture_output=True, text=True, timeout=60)
     assert ok.returncode == 0, ok.stderr
+
+
+# Integer fields: every one has an upper bound (issue #8). The [map], [planning], ... tables
+# of the preset are tests/test_params.py's.
+
+SERVICE_INT_BOUNDS = {
+    "service.planner_failures_to_hold": (1, 1000),
+    "mavlink.system_id": (1, 255),
+    "mavlink.component_id": (1, 255),
+}
+"""Every integer field of [service], [mavlink] and [zenoh] and its range."""
+
+
+def test_every_service_integer_field_has_a_bound_under_test():
+    import typing
+
+    from tacflight.service.config import MavlinkParams, ServiceParams
+    from tacflight.service.zenoh_io import ZenohParams
+
+    found = {f"{table}.{name}" for table, cls in (("service", ServiceParams),
+                                                  ("mavlink", MavlinkParams),
+                                                  ("zenoh", ZenohParams))
+             for name, hint in typing.get_type_hints(cls).items() if hint is int}
+    assert found == set(SERVICE_INT_BOUNDS)
+
+
+@pytest.mark.parametrize(("field", "value"), [
+    (field, value) for field, (lo, hi) in SERVICE_INT_BOUNDS.items()
+    for value in (hi + 1, 2**31, 2**40, 2**63 - 1, lo - 1)])
+def test_an_integer_out_of_range_is_named(tmp_path, field, value):
+    table, name = field.split(".")
+    with pytest.raises(ValueError, match=rf"{field.replace('.', '[.]')} must be an integer in"):
+        load_daemon_config(_write(tmp_path, f"[{table}]\n{name} = {value}\n"))
+
+
+@pytest.mark.parametrize("field", sorted(SERVICE_INT_BOUNDS))
+def test_an_integer_field_takes_its_bounds_and_rejects_bools_and_floats(tmp_path, field):
+    from tacflight.service.config import MavlinkParams, ServiceParams
+
+    table, name = field.split(".")
+    lo, hi = SERVICE_INT_BOUNDS[field]
+    for value in (lo, hi):
+        cfg = load_daemon_config(_write(tmp_path, f"[{table}]\n{name} = {value}\n"))
+        assert getattr(getattr(cfg, table), name) == value
+    cls = {"service": ServiceParams, "mavlink": MavlinkParams}[table]
+    for bad in (True, 2.0, "2"):
+        with pytest.raises(ValueError, match=field.replace(".", r"\.")):
+            cls(**{name: bad})
+    with pytest.raises(ValueError, match=field.replace(".", r"\.")):
+        load_daemon_config(_write(tmp_path, f"[{table}]\n{name} = true\n"))
+
+
+def test_shipped_config_and_defaults_are_within_the_bounds():
+    for cfg in (load_daemon_config(SHIPPED), load_daemon_config(None)):
+        for field, (lo, hi) in SERVICE_INT_BOUNDS.items():
+            table, name = field.split(".")
+            assert lo <= getattr(getattr(cfg, table), name) <= hi
+        assert cfg.core.trajectory.osqp_max_iter <= 1_000_000
