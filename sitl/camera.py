@@ -142,9 +142,12 @@ class DepthCamera:
         dirs[dirs == 0.0] = _TINY
         inv = np.divide(1.0, dirs, out=dirs)  # (3, H, W)
         # Leaving the bounds box from inside: the nearest positive slab exit over the axes.
-        depth = np.where(inv[0] > 0, hi_rel[0], lo_rel[0]) * inv[0]
+        # The camera is strictly inside (lo_rel < 0 < hi_rel), so of hi_rel/d and lo_rel/d
+        # the exit is the positive one, the larger: max() picks the same product that a
+        # test of the sign of 1/d would.
+        depth = np.maximum(hi_rel[0] * inv[0], lo_rel[0] * inv[0])
         for ax in (1, 2):
-            np.minimum(depth, np.where(inv[ax] > 0, hi_rel[ax], lo_rel[ax]) * inv[ax], out=depth)
+            np.minimum(depth, np.maximum(hi_rel[ax] * inv[ax], lo_rel[ax] * inv[ax]), out=depth)
         if not n_boxes:
             return depth
         max_range = self._params.max_range_m

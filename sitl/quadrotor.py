@@ -42,8 +42,9 @@ is only recomputed once the vehicle has moved farther than its clearance at the 
 (the distance is 1-Lipschitz), so the check is exact and cheap in open space.
 
 The hot loop (:meth:`Quadrotor.step`) is scalar Python over a 17-element state
-``[r (3), v (3), q (4), ω (3), T (4)]`` (about 14 µs a step, four evaluations of (8)): on
-vectors this small that beats numpy, whose per-call overhead dominates.
+``[r (3), v (3), q (4), ω (3), T (4)]``, the RK4 stages written out on local floats (about
+8 µs a step, four evaluations of (8)): on vectors this small that beats numpy, whose per-call
+overhead dominates, and loops or comprehensions over the 17 entries, which cost twice as much.
 """
 
 from __future__ import annotations
@@ -177,6 +178,7 @@ class Quadrotor:
         self._inv_tau = 1.0 / self.sim.motor_time_constant_s
         self._drag = self.sim.linear_drag_coeff_n_s_m
         self._deriv = self._make_deriv()
+        self._rest_z_m = self._rest_z()
 
         if initial_pose is None:
             if world is None:
@@ -271,34 +273,40 @@ class Quadrotor:
 
     def _set_command(self, rotor_commands_n: Sequence[float] | np.ndarray) -> None:
         cmd = np.asarray(rotor_commands_n, dtype=float).reshape(-1).tolist()
-        if len(cmd) != 4 or not all(math.isfinite(v) for v in cmd):
+        if len(cmd) != 4:
+            raise ValueError(f"rotor_commands_n must be 4 finite thrusts [N], got "
+                             f"{rotor_commands_n!r}")
+        c1, c2, c3, c4 = cmd
+        isfinite = math.isfinite
+        if not (isfinite(c1) and isfinite(c2) and isfinite(c3) and isfinite(c4)):
             raise ValueError(f"rotor_commands_n must be 4 finite thrusts [N], got "
                              f"{rotor_commands_n!r}")
         if self._armed:
             lo, hi = self.vehicle.thrust_min_n, self.vehicle.thrust_max_n
-            self._cmd = [min(max(v, lo), hi) for v in cmd]
+            self._cmd = [min(max(c1, lo), hi), min(max(c2, lo), hi), min(max(c3, lo), hi),
+                         min(max(c4, lo), hi)]
         else:
             self._cmd = [0.0, 0.0, 0.0, 0.0]
 
-    def _make_deriv(self) -> Callable[[list[float], list[float]], list[float]]:
-        """``deriv(x, cmd)``: ẋ of the 17-element state under the (clipped) rotor commands
-        ``cmd`` (4,), as a closure over the vehicle's constants only (local look-ups: this is
-        the innermost loop; no reference to ``self``, so a copy of the vehicle stays
-        independent)."""
+    def _make_deriv(self) -> Callable[..., tuple[float, ...]]:
+        """``deriv(vx, vy, vz, qw, qx, qy, qz, wx, wy, wz, t1, t2, t3, t4)``: (v̇ (3), q̇ (4),
+        ω̇ (3)) of (8) at that velocity, attitude, body rate and actual rotor thrusts, as a
+        closure over the vehicle's constants only (local look-ups: this is the innermost loop;
+        no reference to ``self``, so a copy of the vehicle stays independent). ṙ is v, and the
+        motor lag Ṫ_p = (T_cmd,p - T_p) / τ_m is evaluated by the caller, which holds the
+        command."""
         (a20, a21, a22, a23), (a30, a31, a32, a33), (a40, a41, a42, a43) = self._alloc_rows
         inv_m = self._inv_m
         d = self._drag * self._inv_m
         ixx, iyy, izz = self._ixx, self._iyy, self._izz
         kyz, kzx, kxy = izz - iyy, ixx - izz, iyy - ixx
-        k = self._inv_tau
         g = GRAVITY_M_S2
 
-        def deriv(s: list[float], cmd: list[float]) -> list[float]:
-            _, _, _, vx, vy, vz, qw, qx, qy, qz, wx, wy, wz, t1, t2, t3, t4 = s
-            c1, c2, c3, c4 = cmd
+        def deriv(vx: float, vy: float, vz: float, qw: float, qx: float, qy: float, qz: float,
+                  wx: float, wy: float, wz: float, t1: float, t2: float, t3: float,
+                  t4: float) -> tuple[float, ...]:
             f = (t1 + t2 + t3 + t4) * inv_m
-            return [
-                vx, vy, vz,
+            return (
                 f * 2.0 * (qx * qz + qw * qy) - d * vx,
                 f * 2.0 * (qy * qz - qw * qx) - d * vy,
                 f * (1.0 - 2.0 * (qx * qx + qy * qy)) - d * vz - g,
@@ -309,29 +317,71 @@ class Quadrotor:
                 (a20 * t1 + a21 * t2 + a22 * t3 + a23 * t4 - kyz * wy * wz) / ixx,
                 (a30 * t1 + a31 * t2 + a32 * t3 + a33 * t4 - kzx * wz * wx) / iyy,
                 (a40 * t1 + a41 * t2 + a42 * t3 + a43 * t4 - kxy * wx * wy) / izz,
-                (c1 - t1) * k, (c2 - t2) * k, (c3 - t3) * k, (c4 - t4) * k,
-            ]
+            )
 
         return deriv
 
     def _rk4(self, dt: float) -> None:
-        x = self._x
+        """One classical RK4 step of the 17-element state, written out on scalars.
+
+        Stage s = 1..4 evaluates the derivative k_s at x + c_s dt k_{s-1} (c = 0, ½, ½, 1): its
+        v̇, q̇, ω̇ are ``a*``, ``b*``, ``e*``, ``f*`` (from ``deriv``) and its Ṫ ``m*``, ``n*``,
+        ``o*``, ``p*``; the new state is x + dt/6 (k1 + 2 (k2 + k3) + k4), then q renormalized.
+        The position never enters a derivative, so the stages only carry its rate, the stage
+        velocity. (Unrolled: comprehensions over the 17 entries cost twice as much.)
+        """
+        px, py, pz, vx, vy, vz, qw, qx, qy, qz, wx, wy, wz, t1, t2, t3, t4 = self._x
+        c1, c2, c3, c4 = self._cmd
+        k = self._inv_tau
         deriv = self._deriv
-        c = self._cmd
         h2 = 0.5 * dt
-        k1 = deriv(x, c)
-        k2 = deriv([a + h2 * b for a, b in zip(x, k1, strict=True)], c)
-        k3 = deriv([a + h2 * b for a, b in zip(x, k2, strict=True)], c)
-        k4 = deriv([a + dt * b for a, b in zip(x, k3, strict=True)], c)
+        # Stage 1 at x.
+        a3, a4, a5, a6, a7, a8, a9, a10, a11, a12 = deriv(
+            vx, vy, vz, qw, qx, qy, qz, wx, wy, wz, t1, t2, t3, t4)
+        m1, m2, m3, m4 = (c1 - t1) * k, (c2 - t2) * k, (c3 - t3) * k, (c4 - t4) * k
+        # Stage 2 at x + dt/2 k1.
+        v2x, v2y, v2z = vx + h2 * a3, vy + h2 * a4, vz + h2 * a5
+        s1, s2, s3, s4 = t1 + h2 * m1, t2 + h2 * m2, t3 + h2 * m3, t4 + h2 * m4
+        b3, b4, b5, b6, b7, b8, b9, b10, b11, b12 = deriv(
+            v2x, v2y, v2z, qw + h2 * a6, qx + h2 * a7, qy + h2 * a8, qz + h2 * a9,
+            wx + h2 * a10, wy + h2 * a11, wz + h2 * a12, s1, s2, s3, s4)
+        n1, n2, n3, n4 = (c1 - s1) * k, (c2 - s2) * k, (c3 - s3) * k, (c4 - s4) * k
+        # Stage 3 at x + dt/2 k2.
+        v3x, v3y, v3z = vx + h2 * b3, vy + h2 * b4, vz + h2 * b5
+        s1, s2, s3, s4 = t1 + h2 * n1, t2 + h2 * n2, t3 + h2 * n3, t4 + h2 * n4
+        e3, e4, e5, e6, e7, e8, e9, e10, e11, e12 = deriv(
+            v3x, v3y, v3z, qw + h2 * b6, qx + h2 * b7, qy + h2 * b8, qz + h2 * b9,
+            wx + h2 * b10, wy + h2 * b11, wz + h2 * b12, s1, s2, s3, s4)
+        o1, o2, o3, o4 = (c1 - s1) * k, (c2 - s2) * k, (c3 - s3) * k, (c4 - s4) * k
+        # Stage 4 at x + dt k3.
+        v4x, v4y, v4z = vx + dt * e3, vy + dt * e4, vz + dt * e5
+        s1, s2, s3, s4 = t1 + dt * o1, t2 + dt * o2, t3 + dt * o3, t4 + dt * o4
+        f3, f4, f5, f6, f7, f8, f9, f10, f11, f12 = deriv(
+            v4x, v4y, v4z, qw + dt * e6, qx + dt * e7, qy + dt * e8, qz + dt * e9,
+            wx + dt * e10, wy + dt * e11, wz + dt * e12, s1, s2, s3, s4)
+        p1, p2, p3, p4 = (c1 - s1) * k, (c2 - s2) * k, (c3 - s3) * k, (c4 - s4) * k
         h6 = dt / 6.0
-        x = [a + h6 * (b1 + 2.0 * (b2 + b3) + b4)
-             for a, b1, b2, b3, b4 in zip(x, k1, k2, k3, k4, strict=True)]
-        n = math.sqrt(x[6] * x[6] + x[7] * x[7] + x[8] * x[8] + x[9] * x[9])
-        x[6] /= n
-        x[7] /= n
-        x[8] /= n
-        x[9] /= n
-        self._x = x
+        qw = qw + h6 * (a6 + 2.0 * (b6 + e6) + f6)
+        qx = qx + h6 * (a7 + 2.0 * (b7 + e7) + f7)
+        qy = qy + h6 * (a8 + 2.0 * (b8 + e8) + f8)
+        qz = qz + h6 * (a9 + 2.0 * (b9 + e9) + f9)
+        n = math.sqrt(qw * qw + qx * qx + qy * qy + qz * qz)
+        self._x = [
+            px + h6 * (vx + 2.0 * (v2x + v3x) + v4x),
+            py + h6 * (vy + 2.0 * (v2y + v3y) + v4y),
+            pz + h6 * (vz + 2.0 * (v2z + v3z) + v4z),
+            vx + h6 * (a3 + 2.0 * (b3 + e3) + f3),
+            vy + h6 * (a4 + 2.0 * (b4 + e4) + f4),
+            vz + h6 * (a5 + 2.0 * (b5 + e5) + f5),
+            qw / n, qx / n, qy / n, qz / n,
+            wx + h6 * (a10 + 2.0 * (b10 + e10) + f10),
+            wy + h6 * (a11 + 2.0 * (b11 + e11) + f11),
+            wz + h6 * (a12 + 2.0 * (b12 + e12) + f12),
+            t1 + h6 * (m1 + 2.0 * (n1 + o1) + p1),
+            t2 + h6 * (m2 + 2.0 * (n2 + o2) + p2),
+            t3 + h6 * (m3 + 2.0 * (n3 + o3) + p3),
+            t4 + h6 * (m4 + 2.0 * (n4 + o4) + p4),
+        ]
 
     def _step_motors_only(self, dt: float) -> None:
         decay = math.exp(-dt * self._inv_tau)
@@ -360,7 +410,7 @@ class Quadrotor:
         self._landed = True
 
     def _touchdown(self) -> None:
-        if self._x[2] > self._rest_z():
+        if self._x[2] > self._rest_z_m:
             return
         x = self._x
         speed = math.sqrt(x[3] * x[3] + x[4] * x[4] + x[5] * x[5])
@@ -477,7 +527,7 @@ class Quadrotor:
         """r̈ (3,) world frame [m/s²] now (0 while landed)."""
         if self._landed:
             return np.zeros(3)
-        return np.array(self._deriv(self._x, self._cmd)[3:6])
+        return np.array(self._deriv(*self._x[3:17])[0:3])
 
     @property
     def state(self) -> VehicleState:

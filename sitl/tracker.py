@@ -45,8 +45,9 @@ Modes (the command passed to :meth:`SetpointTracker.update`):
 * :class:`Idle`: armed, every rotor at T_min (integrators reset). Disarming is the vehicle's
   (:meth:`sitl.quadrotor.Quadrotor.disarm`).
 
-No clock, no I/O. The per-tick cascade is scalar Python on floats: on 3- and 4-vectors numpy's
-per-call overhead costs more than the arithmetic (about 45 µs a tick instead of 200 µs).
+No clock, no I/O. The per-tick cascade is scalar Python on floats, written out per axis: on
+3- and 4-vectors numpy's per-call overhead costs more than the arithmetic, and so do loops and
+comprehensions over three axes (about 25 µs a tick, against 200 µs on numpy arrays).
 """
 
 from __future__ import annotations
@@ -684,27 +685,33 @@ class SetpointTracker:
                           landed: bool) -> tuple[Vec3, Vec3, Vec3]:
         """PX4 ``PositionControl``: returns the velocity setpoint (3,) [m/s] (NaN where not
         controlled), the acceleration setpoint (3,) [m/s²] and the thrust vector (3,) [N],
-        world ENU."""
+        world ENU. (Written out per axis: this runs every tick, and comprehensions over three
+        axes cost more than the arithmetic.)"""
         g = self.gains
-        pos = _floats(state.position_enu_m)
-        c_pos, c_vel, c_acc = cmd.components
-        kp, vp, vi, vd = self._pos_p, self._vel_p, self._vel_i, self._vel_d
+        px, py, pz = _floats(state.position_enu_m)
+        vx, vy, vz = vel
+        (cp0, cp1, cp2), (cv0, cv1, cv2), (ca0, ca1, ca2) = cmd.components
+        kp0, kp1, kp2 = self._pos_p
         # Position P, velocity feed-forward; the position part has priority in the xy limit.
-        vfp = [(c_pos[i] - pos[i]) * kp[i] for i in range(3)]
-        vsp = [_add_if_not_nan(c_vel[i], vfp[i]) for i in range(3)]
-        if math.isfinite(vsp[0]):
-            p0, p1 = _nz(vfp[0]), _nz(vfp[1])
-            vsp[0], vsp[1] = _constrain_xy(p0, p1, vsp[0] - p0, vsp[1] - p1, g.max_vel_xy_m_s)
-        if math.isfinite(vsp[2]):
-            vsp[2] = min(max(vsp[2], -g.max_vel_down_m_s), g.max_vel_up_m_s)
+        f0, f1, f2 = (cp0 - px) * kp0, (cp1 - py) * kp1, (cp2 - pz) * kp2
+        s0, s1, s2 = _add_if_not_nan(cv0, f0), _add_if_not_nan(cv1, f1), _add_if_not_nan(cv2, f2)
+        if math.isfinite(s0):
+            p0, p1 = _nz(f0), _nz(f1)
+            s0, s1 = _constrain_xy(p0, p1, s0 - p0, s1 - p1, g.max_vel_xy_m_s)
+        if math.isfinite(s2):
+            s2 = min(max(s2, -g.max_vel_down_m_s), g.max_vel_up_m_s)
         # Velocity PID (D on the measured acceleration), acceleration feed-forward.
         vint = self._vel_int
         vint[2] = min(max(vint[2], -GRAVITY_M_S2), GRAVITY_M_S2)
-        vdot = self._vel_dot
-        err = [vsp[i] - vel[i] for i in range(3)]
-        acc_des = [_nz(_add_if_not_nan(c_acc[i], err[i] * vp[i] + vint[i] - vd[i] * vdot[i]))
-                   for i in range(3)]
-        a0, a1, a2 = acc_des
+        i0, i1, i2 = vint
+        vd0, vd1, vd2 = self._vel_dot
+        vp0, vp1, vp2 = self._vel_p
+        kd0, kd1, kd2 = self._vel_d
+        e0, e1, e2 = s0 - vx, s1 - vy, s2 - vz
+        d0 = _nz(_add_if_not_nan(ca0, e0 * vp0 + i0 - kd0 * vd0))
+        d1 = _nz(_add_if_not_nan(ca1, e1 * vp1 + i1 - kd1 * vd1))
+        a2 = _nz(_add_if_not_nan(ca2, e2 * vp2 + i2 - kd2 * vd2))
+        a0, a1 = d0, d1
         n_xy = math.hypot(a0, a1)
         if n_xy > g.max_acc_xy_m_s2:
             s = g.max_acc_xy_m_s2 / n_xy
@@ -714,35 +721,37 @@ class SetpointTracker:
         z_specific = GRAVITY_M_S2 if g.decouple_acc else GRAVITY_M_S2 + a2
         n = math.sqrt(a0 * a0 + a1 * a1 + z_specific * z_specific)
         b0, b1, b2 = _limit_tilt(a0 / n, a1 / n, z_specific / n, g.max_tilt_rad)
-        thrust_z = self._mass * (a2 + GRAVITY_M_S2)
-        collective = max(thrust_z / b2, self._thr_min_n)
+        mass = self._mass
+        thr_min, thr_max = self._thr_min_n, self._thr_max_n
+        thrust_z = mass * (a2 + GRAVITY_M_S2)
+        collective = max(thrust_z / b2, thr_min)
         t0, t1, t2 = b0 * collective, b1 * collective, b2 * collective
         # Vertical anti-windup.
-        if ((t2 <= self._thr_min_n and err[2] <= 0.0)
-                or (t2 >= self._thr_max_n and err[2] >= 0.0)):
-            err[2] = 0.0
+        if (t2 <= thr_min and e2 <= 0.0) or (t2 >= thr_max and e2 >= 0.0):
+            e2 = 0.0
         # Prioritize vertical thrust, keeping a horizontal margin.
         thr_xy_norm = math.hypot(t0, t1)
         allocated_xy = min(thr_xy_norm, self._thr_xy_margin_n)
-        t2 = min(t2, math.sqrt(self._thr_max_n ** 2 - allocated_xy ** 2))
-        thr_max_xy = math.sqrt(max(self._thr_max_n ** 2 - t2 ** 2, 0.0))
+        t2 = min(t2, math.sqrt(thr_max ** 2 - allocated_xy ** 2))
+        thr_max_xy = math.sqrt(max(thr_max ** 2 - t2 ** 2, 0.0))
         if thr_xy_norm > thr_max_xy:
             s = thr_max_xy / thr_xy_norm
             t0, t1 = t0 * s, t1 * s
         # Tracking anti-windup on xy: feed back what the saturations took away.
-        pr0, pr1 = t0 / self._mass, t1 / self._mass
-        d0, d1 = acc_des[0], acc_des[1]
+        pr0, pr1 = t0 / mass, t1 / mass
         if d0 * d0 + d1 * d1 > pr0 * pr0 + pr1 * pr1:
             l0, l1 = pr0, pr1
         else:
             l0, l1 = d0, d1
         k = 2.0 / g.vel_xy_p
-        err[0] -= k * (d0 - l0)
-        err[1] -= k * (d1 - l1)
+        e0 -= k * (d0 - l0)
+        e1 -= k * (d1 - l1)
         if not landed and dt > 0.0:
-            for i in range(3):
-                vint[i] += _nz(err[i]) * vi[i] * dt
-        return (vsp[0], vsp[1], vsp[2]), (a0, a1, a2), (t0, t1, t2)
+            vi0, vi1, vi2 = self._vel_i
+            vint[0] = i0 + _nz(e0) * vi0 * dt
+            vint[1] = i1 + _nz(e1) * vi1 * dt
+            vint[2] = i2 + _nz(e2) * vi2 * dt
+        return (s0, s1, s2), (a0, a1, a2), (t0, t1, t2)
 
     def _attitude_control(self, q: Quat, q_sp: Quat, yaw_rate_ff: float) -> Vec3:
         """PX4 ``AttitudeControl``: the body rate setpoint (3,) [rad/s] from the attitude error,
@@ -769,22 +778,28 @@ class SetpointTracker:
     def _rate_control(self, rates: list[float], rates_sp: Vec3, dt: float,
                       landed: bool) -> Vec3:
         """PX4 ``RateControl``: normalized torque (3,) from the body-rate error."""
-        kp, ki, kd, kff = self._rate_p, self._rate_i, self._rate_d, self._rate_ff
-        rint, rdot = self._rate_int, self._rate_dot
-        err = [rates_sp[i] - rates[i] for i in range(3)]
-        torque = tuple(kp[i] * err[i] + rint[i] - kd[i] * rdot[i] + kff[i] * rates_sp[i]
-                       for i in range(3))
+        kp0, kp1, kp2 = self._rate_p
+        kd0, kd1, kd2 = self._rate_d
+        kf0, kf1, kf2 = self._rate_ff
+        rint = self._rate_int
+        i0, i1, i2 = rint
+        rd0, rd1, rd2 = self._rate_dot
+        sp0, sp1, sp2 = rates_sp
+        e0, e1, e2 = sp0 - rates[0], sp1 - rates[1], sp2 - rates[2]
+        torque = (kp0 * e0 + i0 - kd0 * rd0 + kf0 * sp0,
+                  kp1 * e1 + i1 - kd1 * rd1 + kf1 * sp1,
+                  kp2 * e2 + i2 - kd2 * rd2 + kf2 * sp2)
         if not landed and dt > 0.0:
-            lim = self._rate_int_lim
-            for i in range(3):
-                e = err[i]
-                if self._sat_pos[i]:
+            ki, lim = self._rate_i, self._rate_int_lim
+            sat_pos, sat_neg = self._sat_pos, self._sat_neg
+            for i, e in enumerate((e0, e1, e2)):
+                if sat_pos[i]:
                     e = min(e, 0.0)
-                if self._sat_neg[i]:
+                if sat_neg[i]:
                     e = max(e, 0.0)
                 i_factor = max(0.0, 1.0 - (e / _RATE_I_RELAX_RAD_S) ** 2)
                 rint[i] = _clip(rint[i] + i_factor * ki[i] * e * dt, lim[i])
-        return torque  # type: ignore[return-value]
+        return torque
 
     def _mix(self, thrust_n: float, m0: float, m1: float,
              m2: float) -> tuple[tuple[float, ...], bool]:
@@ -792,12 +807,18 @@ class SetpointTracker:
         Returns the rotor thrusts (4,) [N] and whether the demand could not be met."""
         out = _mix_f(self._mixer_cols, thrust_n, m0, m1, m2, self._t_min, self._t_max)
         o0, o1, o2, o3 = out
-        demanded = (thrust_n, m0, m1, m2)
-        achieved = [r[0] * o0 + r[1] * o1 + r[2] * o2 + r[3] * o3 for r in self._alloc_rows]
-        tol = [1e-6 * (1.0 + abs(d)) for d in demanded]
-        self._sat_pos = tuple(achieved[i] < demanded[i] - tol[i] for i in (1, 2, 3))
-        self._sat_neg = tuple(achieved[i] > demanded[i] + tol[i] for i in (1, 2, 3))
-        saturated = any(abs(achieved[i] - demanded[i]) > tol[i] for i in range(4))
+        r0, r1, r2, r3 = self._alloc_rows
+        # What the rotors deliver (thrust, moments) against what was demanded, per row.
+        h0 = r0[0] * o0 + r0[1] * o1 + r0[2] * o2 + r0[3] * o3
+        h1 = r1[0] * o0 + r1[1] * o1 + r1[2] * o2 + r1[3] * o3
+        h2 = r2[0] * o0 + r2[1] * o1 + r2[2] * o2 + r2[3] * o3
+        h3 = r3[0] * o0 + r3[1] * o1 + r3[2] * o2 + r3[3] * o3
+        tol0 = 1e-6 * (1.0 + abs(thrust_n))
+        tol1, tol2, tol3 = 1e-6 * (1.0 + abs(m0)), 1e-6 * (1.0 + abs(m1)), 1e-6 * (1.0 + abs(m2))
+        self._sat_pos = (h1 < m0 - tol1, h2 < m1 - tol2, h3 < m2 - tol3)
+        self._sat_neg = (h1 > m0 + tol1, h2 > m1 + tol2, h3 > m2 + tol3)
+        saturated = (abs(h0 - thrust_n) > tol0 or abs(h1 - m0) > tol1 or abs(h2 - m1) > tol2
+                     or abs(h3 - m2) > tol3)
         return out, saturated
 
 
@@ -809,7 +830,9 @@ def _filtered_derivative(x: list[float], prev: list[float] | None, filt: list[fl
     if dt <= 0.0:
         return filt
     alpha = dt / (dt + tau)
-    return [filt[i] + alpha * ((x[i] - prev[i]) / dt - filt[i]) for i in range(3)]
+    f0, f1, f2 = filt
+    return [f0 + alpha * ((x[0] - prev[0]) / dt - f0), f1 + alpha * ((x[1] - prev[1]) / dt - f1),
+            f2 + alpha * ((x[2] - prev[2]) / dt - f2)]
 
 
 def mix_with_priorities(mixer: np.ndarray, thrust_n: float, moments_n_m: np.ndarray,
@@ -836,14 +859,23 @@ def _mix_f(cols: tuple[tuple[float, ...], ...], thrust_n: float, m0: float, m1: 
            m2: float, lo: float, hi: float) -> tuple[float, ...]:
     """:func:`mix_with_priorities` on floats; ``cols``: the mixer's four columns."""
     c0, c1, c2, c3 = cols
-    t = [c0[i] * thrust_n + c1[i] * m0 + c2[i] * m1 for i in range(4)]
-    t = _desaturate(t, c0, lo, hi, reduce_only=True)
-    t = _desaturate(t, c1, lo, hi)
-    t = _desaturate(t, c2, lo, hi)
-    t = [t[i] + c3[i] * m2 for i in range(4)]
-    t = _desaturate(t, c3, lo, hi + (hi - lo) * _MIN_YAW_MARGIN)
-    t = _desaturate(t, c0, lo, hi, reduce_only=True)
-    return tuple(min(max(v, lo), hi) for v in t)
+    t = [c0[0] * thrust_n + c1[0] * m0 + c2[0] * m1, c0[1] * thrust_n + c1[1] * m0 + c2[1] * m1,
+         c0[2] * thrust_n + c1[2] * m0 + c2[2] * m1, c0[3] * thrust_n + c1[3] * m0 + c2[3] * m1]
+    # Each desaturation is a no-op when every rotor is in range (the rule in flight): test
+    # that here, without the call.
+    if not (lo <= min(t) and max(t) <= hi):
+        t = _desaturate(t, c0, lo, hi, reduce_only=True)
+        t = _desaturate(t, c1, lo, hi)
+        t = _desaturate(t, c2, lo, hi)
+    t = [t[0] + c3[0] * m2, t[1] + c3[1] * m2, t[2] + c3[2] * m2, t[3] + c3[3] * m2]
+    hi_yaw = hi + (hi - lo) * _MIN_YAW_MARGIN
+    if not (lo <= min(t) and max(t) <= hi_yaw):
+        t = _desaturate(t, c3, lo, hi_yaw)
+    if not (lo <= min(t) and max(t) <= hi):
+        t = _desaturate(t, c0, lo, hi, reduce_only=True)
+    t0, t1, t2, t3 = t
+    return (min(max(t0, lo), hi), min(max(t1, lo), hi), min(max(t2, lo), hi),
+            min(max(t3, lo), hi))
 
 
 def _desaturation_gain(t: list[float], direction: tuple[float, ...], lo: float,

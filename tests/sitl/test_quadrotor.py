@@ -266,6 +266,68 @@ def test_rk4_converges_at_fourth_order():
     assert errors[2] < 1e-6
 
 
+def _textbook_rk4_step(x: list[float], cmd: list[float], dt: float, vehicle: VehicleParams,
+                       drag: float, tau: float) -> list[float]:
+    """One RK4 step of (8) with the motor lag, on lists, as written in any textbook: the
+    reference the simulator's written-out step must equal bit for bit."""
+    from tacflight.trajectory.flatness import allocation_matrix
+
+    alloc = allocation_matrix(vehicle)[1:].tolist()
+    m = vehicle.mass_kg
+    ixx, iyy, izz = (vehicle.inertia_xx_kg_m2, vehicle.inertia_yy_kg_m2,
+                     vehicle.inertia_zz_kg_m2)
+
+    def f(s: list[float]) -> list[float]:
+        _, _, _, vx, vy, vz, qw, qx, qy, qz, wx, wy, wz, t1, t2, t3, t4 = s
+        a = (t1 + t2 + t3 + t4) * (1.0 / m)
+        d = drag * (1.0 / m)
+        moments = [r[0] * t1 + r[1] * t2 + r[2] * t3 + r[3] * t4 for r in alloc]
+        return [
+            vx, vy, vz,
+            a * 2.0 * (qx * qz + qw * qy) - d * vx,
+            a * 2.0 * (qy * qz - qw * qx) - d * vy,
+            a * (1.0 - 2.0 * (qx * qx + qy * qy)) - d * vz - G,
+            -0.5 * (qx * wx + qy * wy + qz * wz),
+            0.5 * (qw * wx + qy * wz - qz * wy),
+            0.5 * (qw * wy + qz * wx - qx * wz),
+            0.5 * (qw * wz + qx * wy - qy * wx),
+            (moments[0] - (izz - iyy) * wy * wz) / ixx,
+            (moments[1] - (ixx - izz) * wz * wx) / iyy,
+            (moments[2] - (iyy - ixx) * wx * wy) / izz,
+            *[(c - t) * (1.0 / tau) for c, t in zip(cmd, s[13:17], strict=True)],
+        ]
+
+    k1 = f(x)
+    k2 = f([a + 0.5 * dt * b for a, b in zip(x, k1, strict=True)])
+    k3 = f([a + 0.5 * dt * b for a, b in zip(x, k2, strict=True)])
+    k4 = f([a + dt * b for a, b in zip(x, k3, strict=True)])
+    out = [a + dt / 6.0 * (b1 + 2.0 * (b2 + b3) + b4)
+           for a, b1, b2, b3, b4 in zip(x, k1, k2, k3, k4, strict=True)]
+    n = math.sqrt(sum(v * v for v in out[6:10]))
+    out[6:10] = [v / n for v in out[6:10]]
+    return out
+
+
+@pytest.mark.parametrize("drag", [0.0, 0.3])
+def test_the_written_out_rk4_step_is_the_textbook_step(drag):
+    """The simulator's RK4 (scalar, unrolled for speed) gives exactly, bit for bit, the
+    textbook step of (8) from arbitrary states, commands and step sizes."""
+    rng = np.random.default_rng(7)
+    sim = QuadrotorSimParams(linear_drag_coeff_n_s_m=drag)
+    for _ in range(50):
+        quat = rng.normal(size=4)
+        pose = Pose(rng.uniform(-5, 5, 3), quat / np.linalg.norm(quat))
+        quad = Quadrotor(VEHICLE, sim, None, pose,
+                         vel_enu_m_s=rng.normal(size=3), body_rates_rad_s=rng.normal(size=3),
+                         rotor_thrusts_n=rng.uniform(0.0, VEHICLE.thrust_max_n, 4), armed=True)
+        x0 = list(quad._x)
+        dt = float(rng.uniform(0.1, 1.0)) * 2.0 * sim.motor_time_constant_s
+        quad.step(rng.uniform(0.0, VEHICLE.thrust_max_n, 4), dt)
+        expected = _textbook_rk4_step(x0, quad._cmd, dt, VEHICLE, drag,
+                                      sim.motor_time_constant_s)
+        assert quad._x == expected
+
+
 def test_advance_to_keeps_the_clock_without_drift():
     quad = airborne()
     steps = sum(quad.advance_to(k / 250.0, [HOVER] * 4) for k in range(1, 251))
