@@ -228,6 +228,13 @@ class DistanceField:
         m = _MIN_GROWTH_VOXELS + math.ceil(reach / self.h)
         lo = np.maximum(a_min - m, 0)
         hi = np.minimum(a_max + 1 + m, shape)
+        # Squared index gap to bbox(A) along each axis, for every index of the grid (exact
+        # small integers as floats): a voxel's squared gap is the sum over its three indices.
+        gap_sq = []
+        for b in range(3):
+            idx = np.arange(self.shape[b])
+            g = np.maximum(np.maximum(a_min[b] - idx, idx - a_max[b]), 0).astype(np.float64)
+            gap_sq.append(g * g)
         while True:
             if int(np.prod(hi - lo)) > self.full_fraction * self.n_voxels:
                 return lo, hi  # the caller recomputes everything
@@ -237,7 +244,7 @@ class DistanceField:
                     layer = int(lo[axis]) if side == 0 else int(hi[axis]) - 1
                     if (side == 0 and lo[axis] == 0) or (side == 1 and hi[axis] == shape[axis]):
                         continue
-                    if self._face_ok(axis, layer, lo, hi, a_min, a_max):
+                    if self._face_ok(axis, layer, lo, hi, gap_sq):
                         continue
                     failed = True
                     if side == 0:
@@ -250,17 +257,15 @@ class DistanceField:
                 return lo, hi
 
     def _face_ok(self, axis: int, layer: int, lo: np.ndarray, hi: np.ndarray,
-                 a_min: np.ndarray, a_max: np.ndarray) -> bool:
+                 gap_sq: list[np.ndarray]) -> bool:
         """Whether every voxel q of the box's layer ``layer`` along ``axis`` has
-        D_old(q) + slack <= dist(q, bbox(A))."""
+        D_old(q) + slack <= dist(q, bbox(A)); ``gap_sq``: per axis, the squared index gap of
+        every grid index to bbox(A) (:meth:`_added_box`)."""
         sl = [slice(int(lo[b]), int(hi[b])) for b in range(3)]
         sl[axis] = slice(layer, layer + 1)
         d_old = self._distance[tuple(sl)]
-        gap2 = np.zeros(d_old.shape)
-        for b in range(3):
-            idx = np.arange(sl[b].start, sl[b].stop)
-            g = np.maximum(np.maximum(a_min[b] - idx, idx - a_max[b]), 0).astype(np.float64)
-            gap2 = gap2 + (g * g).reshape([-1 if c == b else 1 for c in range(3)])
+        gap2 = gap_sq[0][sl[0]].reshape(-1, 1, 1) + gap_sq[1][sl[1]].reshape(1, -1, 1)
+        gap2 = gap2 + gap_sq[2][sl[2]].reshape(1, 1, -1)
         gap = np.sqrt(gap2) * self.h
         return bool(np.all(d_old + _SHELL_SLACK_VOXELS * self.h <= gap))
 
@@ -281,13 +286,8 @@ class DistanceField:
 
 def _bbox(mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Index box [lo, hi) (3,) of the True voxels of a non-empty 3-D mask."""
-    lo = np.zeros(3, dtype=np.int64)
-    hi = np.zeros(3, dtype=np.int64)
-    for a in range(3):
-        other = tuple(b for b in range(3) if b != a)
-        idx = np.flatnonzero(mask.any(axis=other))
-        lo[a], hi[a] = idx[0], idx[-1] + 1
-    return lo, hi
+    ijk = np.stack(np.unravel_index(np.flatnonzero(mask), mask.shape), axis=-1)
+    return ijk.min(axis=0).astype(np.int64), ijk.max(axis=0).astype(np.int64) + 1
 
 
 def _read_only(a: np.ndarray) -> np.ndarray:

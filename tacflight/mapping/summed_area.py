@@ -14,7 +14,12 @@ def summed_area(mask: np.ndarray) -> np.ndarray:
     """Summed-area table (nx+1, ny+1, nz+1) int64 of a grid (nx, ny, nz), with a zero border:
     ``table[i, j, k]`` is the sum of ``mask[:i, :j, :k]``."""
     table = np.zeros(tuple(s + 1 for s in mask.shape), dtype=np.int64)
-    table[1:, 1:, 1:] = mask.cumsum(axis=0, dtype=np.int64).cumsum(axis=1).cumsum(axis=2)
+    inner = table[1:, 1:, 1:]
+    # The three cumulative sums written straight into the table (a running sum along an
+    # axis may overwrite its input), without temporaries of the table's size.
+    np.cumsum(mask, axis=0, dtype=np.int64, out=inner)
+    np.cumsum(inner, axis=1, out=inner)
+    np.cumsum(inner, axis=2, out=inner)
     return table
 
 

@@ -366,10 +366,14 @@ class VoxelMap:
         flat = ((i * grid.shape[1] + j) * grid.shape[2] + k)[ok]
         if flat.size == 0:
             return _EMPTY
-        mark = self._mark
-        mark[flat] = True
-        unique = np.flatnonzero(mark)
-        mark[unique] = False
+        # Unique and sorted, through the scratch marks (cheaper than sorting), scanning only
+        # the span of flat indices the hits cover.
+        lo, hi = int(flat.min()), int(flat.max()) + 1
+        span = self._mark[lo:hi]
+        span[flat - lo] = True
+        unique = np.flatnonzero(span)
+        span[unique] = False
+        unique += lo
         return unique
 
     def _free_voxels(
@@ -408,33 +412,54 @@ class VoxelMap:
         cols = self._columns_in_view(camera, col, up, (axes[0][:, None], axes[1][None, :]), h)
         if cols.size == 0:
             return _EMPTY
-        x, y, z = ((c.reshape(-1)[cols][:, None] + u[None, :]).reshape(-1)
+        # The candidates are laid out k-major, (nk, n_cols) flattened, so that the broadcast
+        # runs along the long axis; every test below is per candidate, and the result is put
+        # back in column-major order (by column, then k) at the end.
+        nk = len(axes[2])
+        n = cols.size * nk
+        x, y, z = (np.add(u[:, None], c.reshape(-1)[cols][None, :]).reshape(n)
                    for c, u in zip(col, up, strict=True))
-        # Centres behind the camera or beyond range can't be missed; half a voxel of slack in
-        # x keeps the voxels the camera sits in or next to. (A cheap test on the squared
-        # distance first, with slack, then the exact one on what is left.)
-        keep = x > -0.5 * h
+        # Every candidate is carried to the end (no compaction: nearly all of them lie in
+        # front and in range). Centres beyond range can't be missed: in_range. Centres behind
+        # the camera can't be missed either, except within half a voxel of it in x, where the
+        # border test below may keep the voxels the camera sits in or next to.
         d2 = x * x
-        d2 += y * y
-        d2 += z * z
-        keep &= d2 < (r_max * r_max) * (1.0 + 1e-9)
-        keep = np.flatnonzero(keep)
-        x, y, z = x[keep], y[keep], z[keep]
-        dist = np.sqrt(d2[keep])
+        tmp = y * y
+        d2 += tmp
+        np.multiply(z, z, out=tmp)
+        d2 += tmp
+        dist = np.sqrt(d2, out=d2)
         in_range = dist < r_max
         fx = camera.fx_px
         with np.errstate(divide="ignore", invalid="ignore"):
-            inv = 1.0 / np.maximum(x, 1e-9)
-            u = np.rint(camera.cx_px - fx * y * inv)
-            v = np.rint(camera.cy_px - fx * z * inv)
+            inv = np.maximum(x, 1e-9)
+            np.divide(1.0, inv, out=inv)
+            # u = rint(cx - fx y / x), v = rint(cy - fx z / x), in place.
+            u = np.multiply(y, fx)
+            u *= inv
+            np.subtract(camera.cx_px, u, out=u)
+            np.rint(u, out=u)
+            v = np.multiply(z, fx)
+            v *= inv
+            np.subtract(camera.cy_px, v, out=v)
+            np.rint(v, out=v)
         width, height = camera.width_px, camera.height_px
-        inside = (u >= 0) & (u < width) & (v >= 0) & (v < height) & (x > 0)
+        inside = u >= 0
+        inside &= u < width
+        inside &= v >= 0
+        inside &= v < height
+        inside &= x > 0
         np.clip(u, 0, width - 1, out=u)
         np.clip(v, 0, height - 1, out=v)
-        pixel = (v * width + u).astype(np.int64)
+        pixel = np.multiply(v, width, out=tmp)
+        pixel += u
+        pixel = pixel.astype(np.int64)
         # Centres outside the image: keep the voxel when the border ray through the clamped pixel
         # passes within it (its closest point to the centre lies inside the cube).
-        outside = np.flatnonzero(~inside & in_range)
+        maybe = ~inside
+        maybe &= in_range
+        maybe &= x > -0.5 * h
+        outside = np.flatnonzero(maybe)
         if outside.size:
             outside = self._near_border(camera, outside, x, y, z, u, v, h)
         if outside.size:
@@ -443,15 +468,20 @@ class VoxelMap:
             s = np.einsum("ij,ij->i", ray, p) / np.einsum("ij,ij->i", ray, ray)
             offset = ray * np.maximum(s, 0.0)[:, None] - p
             offset_world = np.einsum("ij,kj->ik", offset, rotation)  # no BLAS threads
-            inside[outside] = np.max(np.abs(offset_world), axis=1) <= 0.5 * h
-        free = inside & in_range
+            np.abs(offset_world, out=offset_world)
+            reach = np.maximum(offset_world[:, 0], offset_world[:, 1])
+            np.maximum(reach, offset_world[:, 2], out=reach)
+            inside[outside] = reach <= 0.5 * h
+        free = inside
+        free &= in_range
         free &= dist < free_range[pixel]
         # Index among the candidates -> flat index into the grid.
         _, ny, nz = grid.shape
         column_base = (np.arange(lo_ijk[0], hi_ijk[0])[:, None] * ny
                        + np.arange(lo_ijk[1], hi_ijk[1])[None, :]) * nz
-        flat = column_base.reshape(-1)[cols][:, None] + np.arange(lo_ijk[2], hi_ijk[2])[None, :]
-        return flat.reshape(-1)[keep[free]]
+        free = np.flatnonzero(free.reshape(nk, cols.size).T)
+        column, k = np.divmod(free, nk)
+        return column_base.reshape(-1)[cols[column]] + (k + lo_ijk[2])
 
     @staticmethod
     def _columns_in_view(
@@ -529,17 +559,22 @@ class VoxelMap:
         p = self.params
         log_odds = self._log_odds.reshape(-1)
         state = self._state.reshape(-1)
-        touched = np.concatenate([hit_flat, free_flat])
-        before = state[touched].copy()
+        touched = np.concatenate([hit_flat, free_flat])  # no duplicates: hits are unique,
+        before = state[touched]  # and misses exclude them
         if free_flat.size:
             log_odds[free_flat] = np.maximum(log_odds[free_flat] + p.log_odds_miss, p.log_odds_min)
         if hit_flat.size:
             log_odds[hit_flat] = np.minimum(log_odds[hit_flat] + p.log_odds_hit, p.log_odds_max)
-        state[touched] = np.where(log_odds[touched] > 0, OCCUPIED, FREE)
-        return self._changes(touched, before)
+        after = np.where(log_odds[touched] > 0, OCCUPIED, FREE).astype(np.uint8)
+        state[touched] = after
+        return self._changes(touched, before, after)
 
-    def _changes(self, flat: np.ndarray, before: np.ndarray) -> MapUpdate:
-        after = self._state.reshape(-1)[flat]
+    def _changes(self, flat: np.ndarray, before: np.ndarray,
+                 after: np.ndarray | None = None) -> MapUpdate:
+        """What changed between the states ``before`` and ``after`` (default: the states now)
+        of the voxels ``flat``; counts the versions and queues the O changes."""
+        if after is None:
+            after = self._state.reshape(-1)[flat]
         moved = before != after
         if not moved.any():
             return MapUpdate(_EMPTY, _EMPTY, _EMPTY)

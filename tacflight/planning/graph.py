@@ -58,6 +58,13 @@ class VoxelGraph:
         """(26,) edge lengths [m], in the order of :attr:`offsets`."""
         self.neighbours = tuple(zip(self.offsets.tolist(), self.lengths_m.tolist(), strict=True))
         """((offset, length_m), ...) for the inner loops."""
+        self.neighbour_groups = tuple(
+            (length, tuple(off for off, ln in self.neighbours if ln == length))
+            for length in sorted(set(self.lengths_m.tolist()))
+        )
+        """((length_m, (offset, ...)), ...): :attr:`neighbours` grouped by edge length (the 6
+        faces, 12 edges, 8 corners), in the order of :attr:`offsets` within a group. An inner
+        loop that only needs the set of neighbours computes a length's product once."""
         self.heuristic_scale = params.shelter_cost_min * h
         """μ8 times the voxel edge: h = heuristic_scale · |Δijk| (eq. 4 in voxel units)."""
         self.blocking_distance_m = blocking_distance_m(params, h)

@@ -33,11 +33,12 @@ Implementation: heapq with lazy deletion, one *live* entry per inconsistent vert
 kept in an array; older entries are dropped when they surface, stale ones re-keyed), g and rhs
 in ``array('d')`` indexed by flat vertex ids (numpy views for the vectorised repair), the
 optimised D* Lite update of predecessors (an rhs is only recomputed when the expanded vertex was
-its minimiser). The stopping test expands keys that tie with the vehicle's within rounding:
-where κ = μ8 along a straight run the heuristic is exact and such ties are the rule, and
-stopping on them in floating point left the vehicle with a too-cheap g. The vehicle's own voxel
-may lie inside the clearance band (not in O): it is then a start vertex with edges out into
-traversable voxels only.
+its minimiser), and a memo of the heuristic per vertex for the current vehicle voxel (cleared,
+entry by entry, when the vehicle moves). The stopping test expands keys that tie with the
+vehicle's within rounding: where κ = μ8 along a straight run the heuristic is exact and such
+ties are the rule, and stopping on them in floating point left the vehicle with a too-cheap g.
+The vehicle's own voxel may lie inside the clearance band (not in O): it is then a start vertex
+with edges out into traversable voxels only.
 """
 
 from __future__ import annotations
@@ -120,6 +121,13 @@ class LpaStarPlanner:
         self._g_np = np.frombuffer(self._g, dtype=np.float64)
         self._rhs_np = np.frombuffer(self._rhs, dtype=np.float64)
         self._qk_np = np.frombuffer(self._qk, dtype=np.float64)
+        # Memo of the heuristic h(x) = heuristic_scale · |x - start| in voxel units (-1: not
+        # computed yet), valid for the start vertex _h_start; cleared when the vehicle moves.
+        self._h = array("d", [-1.0]) * n
+        self._h_np = np.frombuffer(self._h, dtype=np.float64)
+        self._h_start = -1
+        self._h_set: list[int] = []  # the vertices whose memo is set
+        self._mark = np.zeros(n, dtype=bool)  # scratch of _repair, always all False
         self._heap: list[tuple[float, float, int]] = []
         self._root = -1
         self._start = -1
@@ -261,9 +269,19 @@ class LpaStarPlanner:
         """Recompute rhs of every vertex with a changed edge; queue the inconsistent ones."""
         graph = self.graph
         offsets = graph.offsets
-        changed = np.unique(changed)
+        # The changed vertices and their neighbours, unique and sorted (through scratch marks
+        # over the span they cover: cheaper than np.unique on 27 times as many ids).
+        changed = np.asarray(changed, dtype=np.int64)
+        if changed.size == 0:
+            return
         around = (changed[:, None] + offsets[None, :]).reshape(-1)
-        verts = np.unique(np.concatenate([changed, around]))
+        lo = min(int(changed.min()), int(around.min()))
+        span = self._mark[lo : max(int(changed.max()), int(around.max())) + 1]
+        span[changed - lo] = True
+        span[around - lo] = True
+        verts = np.flatnonzero(span)
+        span[verts] = False
+        verts += lo
         # Only voxels of V: padding vertices are blocked and never carry a value.
         ijk = graph.ijk_of_vertex(verts)
         inside = np.all((ijk >= 0) & (ijk < np.asarray(graph.grid.shape)), axis=1)
@@ -311,11 +329,19 @@ class LpaStarPlanner:
         Each inconsistent vertex has one *live* queue entry, whose key1 is kept in ``qk``;
         older entries of the vertex are skipped when they surface, and an entry whose key went
         stale (k_m grew, or the vehicle moved) is re-keyed in place.
+
+        Hot loop, on Python floats and ints only: the heuristic of a vertex is computed once
+        per start vertex (memo ``hm``, -1 = not yet), and the neighbours are visited in groups
+        of equal edge length so that the cost through an edge is computed once per group. The
+        visiting order within an expansion does not matter: each neighbour's update depends
+        only on g, rhs of other vertices that the expansion does not change, and the queue pops
+        its entries in key order whatever the order they were pushed in.
         """
         graph = self.graph
         g, rhs, w, qk = self._g, self._rhs, graph.weight, self._qk
         heap = self._heap
         nbrs = graph.neighbours
+        groups = graph.neighbour_groups
         heappush, heappop, heapreplace = heapq.heappush, heapq.heappop, heapq.heapreplace
         sqrt = math.sqrt
         s, root = self._start, self._root
@@ -324,6 +350,11 @@ class LpaStarPlanner:
         sx, sy = graph.stride_x, graph.stride_y
         si, r0 = divmod(s, sx)
         sj, sk = divmod(r0, sy)
+        if self._h_start != s:
+            self._reset_heuristic_memo(s)
+        hm = self._h
+        memo_set = self._h_set.append
+        shrink = 1.0 - _REL_TOL
         check_clock = deadline_s is not None and clock is not None
         limit = math.inf if deadline_s is None else float(deadline_s)
         tick: Callable[[], float] = clock if clock is not None else (lambda: -math.inf)
@@ -348,10 +379,15 @@ class LpaStarPlanner:
                 # vertices tie with the vehicle's key up to the last bit.
                 break
             m = gu if gu < ru else ru
-            i, r = divmod(u, sx)
-            j, k = divmod(r, sy)
-            di, dj, dk = i - si, j - sj, k - sk
-            nk1 = m + hs * sqrt(di * di + dj * dj + dk * dk) + km
+            hu = hm[u]
+            if hu < 0.0:
+                i, r = divmod(u, sx)
+                j, k = divmod(r, sy)
+                di, dj, dk = i - si, j - sj, k - sk
+                hu = hs * sqrt(di * di + dj * dj + dk * dk)
+                hm[u] = hu
+                memo_set(u)
+            nk1 = m + hu + km
             if k1 != nk1 or k2 != m:
                 heapreplace(heap, (nk1, m, u))
                 qk[u] = nk1
@@ -367,23 +403,28 @@ class LpaStarPlanner:
             expansions += 1
             wu = w[u]
             if gu > ru:
-                # Over-consistent: settle g and relax the predecessors x (edges x -> u).
+                # Over-consistent: settle g and relax the predecessors x (edges x -> u); a
+                # blocked x is skipped unless it is the vehicle's.
                 g[u] = ru
-                for off, length in nbrs:
-                    x = u + off
-                    if w[x] == INF and x != s:
-                        continue
+                for length, offsets in groups:
                     c = ru + wu * length
-                    if c < rhs[x]:
-                        rhs[x] = c
-                        gx = g[x]
-                        mx = gx if gx < c else c
-                        i, r = divmod(x, sx)
-                        j, k = divmod(r, sy)
-                        di, dj, dk = i - si, j - sj, k - sk
-                        kx = mx + hs * sqrt(di * di + dj * dj + dk * dk) + km
-                        heappush(heap, (kx, mx, x))
-                        qk[x] = kx
+                    for off in offsets:
+                        x = u + off
+                        if c < rhs[x] and (w[x] != INF or x == s):
+                            rhs[x] = c
+                            gx = g[x]
+                            mx = gx if gx < c else c
+                            hx = hm[x]
+                            if hx < 0.0:
+                                i, r = divmod(x, sx)
+                                j, k = divmod(r, sy)
+                                di, dj, dk = i - si, j - sj, k - sk
+                                hx = hs * sqrt(di * di + dj * dj + dk * dk)
+                                hm[x] = hx
+                                memo_set(x)
+                            kx = mx + hx + km
+                            heappush(heap, (kx, mx, x))
+                            qk[x] = kx
             else:
                 # Under-consistent: raise g to inf, recompute the rhs that went through u.
                 g[u] = INF
@@ -391,31 +432,51 @@ class LpaStarPlanner:
                     ku = ru + (nk1 - m)
                     heappush(heap, (ku, ru, u))
                     qk[u] = ku
-                for off, length in nbrs:
-                    x = u + off
-                    if x == root or (w[x] == INF and x != s):
-                        continue
-                    via = gu + wu * length
-                    if rhs[x] >= via * (1.0 - _REL_TOL):
+                for length, offsets in groups:
+                    via = (gu + wu * length) * shrink
+                    for off in offsets:
+                        x = u + off
+                        if rhs[x] < via or x == root or (w[x] == INF and x != s):
+                            continue
+                        # rhs(x) = min over y of g(y) + κ(y) |y - x|; the edge term is >= 0,
+                        # so a y whose g alone is no better is skipped without it.
                         best = INF
                         for off2, length2 in nbrs:
                             y = x + off2
-                            c = g[y] + w[y] * length2
-                            if c < best:
-                                best = c
+                            gy = g[y]
+                            if gy < best:
+                                c = gy + w[y] * length2
+                                if c < best:
+                                    best = c
                         rhs[x] = best
                         gx = g[x]
                         if gx != best:
                             mx = gx if gx < best else best
-                            i, r = divmod(x, sx)
-                            j, k = divmod(r, sy)
-                            di, dj, dk = i - si, j - sj, k - sk
-                            kx = mx + hs * sqrt(di * di + dj * dj + dk * dk) + km
+                            hx = hm[x]
+                            if hx < 0.0:
+                                i, r = divmod(x, sx)
+                                j, k = divmod(r, sy)
+                                di, dj, dk = i - si, j - sj, k - sk
+                                hx = hs * sqrt(di * di + dj * dj + dk * dk)
+                                hm[x] = hx
+                                memo_set(x)
+                            kx = mx + hx + km
                             heappush(heap, (kx, mx, x))
                             qk[x] = kx
                         elif qk[x] >= 0.0:
                             qk[x] = -1.0  # consistent again: its entry is dead
         return expansions
+
+    def _reset_heuristic_memo(self, start: int) -> None:
+        """Clear the heuristic memo for a new start vertex: only the entries set, unless that
+        is a good part of the graph (a small repair must not pay for a full clear)."""
+        touched = self._h_set
+        if 16 * len(touched) > self.graph.n_vertices:
+            self._h_np.fill(-1.0)
+        elif touched:
+            self._h_np[np.array(touched, dtype=np.int64)] = -1.0
+        touched.clear()
+        self._h_start = start
 
     def _extract_path(self, s: int, t: int) -> list[int]:
         """Follow the minimiser of c(x, y) + g(y) from the vehicle to the goal (LPA*'s trace)."""

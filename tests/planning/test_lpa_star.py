@@ -190,6 +190,45 @@ def test_repair_is_cheaper_than_a_new_search() -> None:
     assert planner.plan(start, goal).expansions == 0
 
 
+def test_neighbour_groups_partition_the_neighbours_by_length() -> None:
+    graph = VoxelGraph(empty_map((4, 3, 3)).grid, PlanningParams())
+    lengths = [length for length, _ in graph.neighbour_groups]
+    assert lengths == sorted(set(graph.lengths_m.tolist())) and len(lengths) == 3
+    grouped = sorted((off, length) for length, offs in graph.neighbour_groups for off in offs)
+    assert grouped == sorted(graph.neighbours)
+    assert [len(offs) for _, offs in graph.neighbour_groups] == [6, 12, 8]
+
+
+def test_heuristic_memo_is_the_heuristic_to_the_current_start() -> None:
+    """The memo the search keeps of h(x) = μ8 |x - start| holds exactly that for the vertices
+    it has set (and nothing else) while the vehicle moves and the goal changes."""
+    rng = np.random.default_rng(3)
+    vm = random_map(rng, (24, 18, 6), 0.03)
+    p = PlanningParams(vehicle_radius_m=0.1)
+    planner = LpaStarPlanner(vm.grid, p)
+    planner.update_from_map(vm)
+    graph = planner.graph
+    ends = pick(rng, vm, p, n=3)
+    position, goals = centre(vm, ends[0]), [centre(vm, ends[1]), centre(vm, ends[2])]
+    checked = 0
+    for step in range(6):
+        try:
+            plan = planner.plan(position, goals[step // 3])
+        except GoalUnreachable:
+            continue
+        position = plan.waypoints_enu_m[min(1, len(plan.waypoints_enu_m) - 1)]
+        memo = np.asarray(planner._h_np)
+        s = planner._start
+        assert planner._h_start == s
+        set_ids = np.flatnonzero(memo >= 0.0)
+        assert sorted(planner._h_set) == set_ids.tolist()
+        assert np.all(memo[memo < 0.0] == -1.0)
+        for x in set_ids[:: max(1, set_ids.size // 200)].tolist():
+            assert memo[x] == graph.heuristic(int(x), s)
+        checked += 1
+    assert checked >= 2
+
+
 def test_start_in_obstacle_or_outside_raises_start_occupied() -> None:
     vm = empty_map((10, 10, 5))
     vm.set_state(np.array([[2, 2, 2]]), OCCUPIED)
