@@ -47,9 +47,10 @@ from pathlib import Path
 from typing import Any, Protocol
 
 import numpy as np
+from scipy import ndimage
 
 from tacflight.exploration import GoalSelector
-from tacflight.mapping import FREE, OCCUPIED, VoxelMap
+from tacflight.mapping import FREE, OCCUPIED, UNEXPLORED, VoxelMap
 from tacflight.messages import DepthFrame, Pose, Setpoint, VehicleState, quat_from_euler
 from tacflight.params import Config, MapParams
 from tacflight.planning import GoalUnreachable, LpaStarPlanner, PlanTimeout, StartOccupied
@@ -157,6 +158,10 @@ class Guidance:
         zc = self.map.grid.centers()[2]
         self._out_of_band = ((zc < self.home_enu_m[2] - self.params.flight_floor_below_home_m)
                              | (zc > self.home_enu_m[2] + self.params.flight_ceiling_above_home_m))
+        self._unseen_layers, self._unseen_ball = self._unseen_geometry()
+        self._unseen_zone = np.zeros(self.map.shape, dtype=bool)
+        self._unseen_version = -1
+        self._update_unseen_zone()
         self.planner.update_map(self._banded(self.map.distance_grid()), None)
         self.counters = GuidanceCounters()
         self.phase = Phase.TAKEOFF
@@ -171,6 +176,7 @@ class Guidance:
         self._resume = Phase.EXPLORE
         self._pending_o: list[np.ndarray] = []
         self._snapshot: VoxelMap = copy.deepcopy(self.map)
+        self._obstacles = _SeenObstacles(self._snapshot, self._unseen_layers)
         self._next_replan_t = -math.inf
         self._replan_now = False
         self._mpc_t0 = 0.0
@@ -389,13 +395,61 @@ class Guidance:
             out = np.array(d)
         band = self._out_of_band
         out[:, :, band] = np.minimum(out[:, :, band], 1e-3)
+        zone = self._unseen_zone
+        out[zone] = np.minimum(out[zone], 1e-3)
         return out
+
+    def _unseen_geometry(self) -> tuple[np.ndarray, np.ndarray]:
+        """The layers (nz,) bool whose unexplored voxels count as O (those above the flight
+        band, with ``guidance.unseen_above_band_is_obstacle``), and the ball (odd, odd, odd)
+        bool of the voxel offsets nearer to a voxel's centre than the planner's clearance
+        (``planning.clearance_m`` plus ``guidance.planning_margin_m``)."""
+        grid = self.map.grid
+        h = grid.voxel_size_m
+        zc = grid.centers()[2]
+        if not self.params.unseen_above_band_is_obstacle:
+            return np.zeros(zc.shape, dtype=bool), np.ones((1, 1, 1), dtype=bool)
+        layers = zc > self.home_enu_m[2] + self.params.flight_ceiling_above_home_m
+        clearance = self.config.planning.clearance_m + self.params.planning_margin_m
+        r = math.ceil(clearance / h)
+        o = np.arange(-r, r + 1)
+        i, j, k = np.meshgrid(o, o, o, indexing="ij")
+        ball = (i * i + j * j + k * k) * (h * h) < clearance * clearance - 1e-9
+        return layers, ball
+
+    def _update_unseen_zone(self) -> np.ndarray:
+        """Bring the zone of flight-band voxels nearer than the planner's clearance to a
+        counted unseen voxel up to the map; return the flat indices of the voxels that entered
+        or left it."""
+        self._unseen_version = self.map.version
+        counted = np.nonzero(self._unseen_layers)[0]
+        in_band = np.nonzero(~self._out_of_band)[0]
+        if counted.size == 0 or in_band.size == 0:
+            return np.zeros(0, dtype=np.int64)
+        r = self._unseen_ball.shape[2] // 2
+        # Only band layers within r of a counted layer can be in the zone.
+        k0 = max(int(in_band[0]), int(counted[0]) - r)
+        k1 = min(int(in_band[-1]) + 1, int(counted[-1]) + 1 + r)
+        zone = np.zeros(self.map.shape, dtype=bool)
+        if k1 > k0:
+            a, b = max(k0 - r, 0), min(k1 + r, self.map.shape[2])
+            unseen = (self.map.state[:, :, a:b] == UNEXPLORED) & self._unseen_layers[a:b]
+            if unseen.any():
+                grown = ndimage.binary_dilation(unseen, structure=self._unseen_ball)
+                zone[:, :, k0:k1] = grown[:, :, k0 - a:k1 - a]
+        changed = np.flatnonzero(zone != self._unseen_zone)
+        self._unseen_zone = zone
+        return changed
 
     def _replan(self, t: float, state: VehicleState) -> None:
         gp = self.params
         self._next_replan_t = t + 1.0 / gp.replan_rate_hz
         self._replan_now = False
         self.counters.replans += 1
+        if self._unseen_version != self.map.version:
+            zone_changed = self._update_unseen_zone()
+            if zone_changed.size:
+                self._pending_o.append(zone_changed)
         if self._pending_o:
             changed = np.unique(np.concatenate(self._pending_o))
             self._pending_o.clear()
@@ -403,6 +457,7 @@ class Guidance:
         if self._snapshot.version != self.map.version:
             self.map.distance_grid()  # computed once, carried into the copy
             self._snapshot = copy.deepcopy(self.map)
+            self._obstacles = _SeenObstacles(self._snapshot, self._unseen_layers)
         pos = np.asarray(state.position_enu_m, dtype=float)
         mission = self._resume
         if mission is Phase.RETURN:
@@ -561,7 +616,7 @@ class Guidance:
                 self.counters.state_resets += 1
             chi0 = _chi_of_state(state)
         try:
-            sol = self._follower.plan(t, chi0, self._snapshot)
+            sol = self._follower.plan(t, chi0, self._obstacles)
         except MpcInfeasible:
             self.counters.mpc_infeasible += 1
             self._infeasible_run += 1
@@ -612,6 +667,31 @@ class Guidance:
 # --------------------------------------------------------------------------------------------
 # Helpers
 # --------------------------------------------------------------------------------------------
+
+
+class _SeenObstacles:
+    """The obstacle query the MPC sees: the map snapshot's O, plus (for the collision
+    constraints (17) only) the unexplored voxels above the flight band (``guidance.
+    unseen_above_band_is_obstacle``); r_O and d2(·, O) of the tactical terms stay O's."""
+
+    def __init__(self, snapshot: VoxelMap, layers: np.ndarray) -> None:
+        self._map = snapshot
+        self._layers = layers
+        self._any = bool(layers.any())
+        self.version = snapshot.version
+
+    def obstacle_points_in_box(self, lo_m: np.ndarray, hi_m: np.ndarray) -> np.ndarray:
+        points = self._map.obstacle_points_in_box(lo_m, hi_m)
+        if not self._any:
+            return points
+        unseen = self._map.points_in_box(lo_m, hi_m, UNEXPLORED, self._layers)
+        return np.concatenate([points, unseen]) if len(unseen) else points
+
+    def nearest_obstacle_point(self, points_m: np.ndarray) -> np.ndarray:
+        return self._map.nearest_obstacle_point(points_m)
+
+    def obstacle_distance(self, points_m: np.ndarray) -> np.ndarray:
+        return self._map.obstacle_distance(points_m)
 
 
 def _direction_of(state: VehicleState) -> np.ndarray:

@@ -789,6 +789,16 @@ class GuidanceParams:
     stay at 0), so paths keep room for the MPC's and the tracker's deviations. >= 0.
     Default 0.15."""
 
+    unseen_above_band_is_obstacle: bool = True
+    """Unseen space above the flight band counts as an obstacle: the unexplored voxels whose
+    centre lies more than ``flight_ceiling_above_home_m`` above the home point are O for the
+    planner's hard clearance and for the MPC's collision constraints (not for the shelter
+    cost). The vehicle never flies there, but a forward camera does not see straight up: a
+    ceiling beam just above the band, not yet seen, would otherwise be grazed by a vehicle
+    near the top of the band (measured: the daemon on test_room). With it the vehicle keeps
+    the clearance from space above the band until it has seen that space (from afar).
+    Default true."""
+
     def __post_init__(self) -> None:
         p = "guidance"
         for name in ("replan_rate_hz", "setpoint_rate_hz", "takeoff_climb_speed_m_s",
@@ -800,6 +810,9 @@ class GuidanceParams:
         check_nonnegative(f"{p}.initial_scan_rad", self.initial_scan_rad)
         check_nonnegative(f"{p}.planning_margin_m", self.planning_margin_m)
         _check_int(f"{p}.max_goal_retries", self.max_goal_retries, 1)
+        if not isinstance(self.unseen_above_band_is_obstacle, bool):
+            _fail(f"{p}.unseen_above_band_is_obstacle",
+                  f"must be true or false, got {self.unseen_above_band_is_obstacle!r}")
 
 
 # --------------------------------------------------------------------------------------------

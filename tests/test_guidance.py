@@ -195,3 +195,52 @@ def test_resume_from_hold_replans_from_the_measured_state() -> None:
     g.step(t + 5.0, _state(t + 5.0, elsewhere))
     assert g.counters.paths > paths
     np.testing.assert_allclose(g.path.points_enu_m[0], elsewhere, atol=0.3)
+
+
+def _band_top_weights(g: Guidance, ij: tuple[int, int]) -> tuple[float, float, int]:
+    """Planner weights at the top in-band voxel of column ``ij`` and at the in-band voxel a
+    whole clearance below the first layer above the band; and the index of that layer."""
+    zc = g.map.grid.centers()[2]
+    above = np.nonzero(zc > HOME[2] + g.params.flight_ceiling_above_home_m)[0][0]
+    clearance = g.config.planning.clearance_m + g.params.planning_margin_m
+    k_clear = above - math.ceil(clearance / g.map.grid.voxel_size_m - 1e-9)
+    graph = g.planner.graph
+    w = graph.weight_np[graph.vertex_of_ijk(np.array([[*ij, above - 1], [*ij, k_clear]]))]
+    return float(w[0]), float(w[1]), int(above)
+
+
+def test_unseen_space_above_the_band_keeps_the_vehicle_a_clearance_below_it() -> None:
+    # A forward camera does not see straight up (a ceiling beam just above the band): while
+    # the space above the flight band is unseen, the band's voxels within the planner's
+    # clearance of it are blocked and its voxels are obstacle points for the MPC. Seen free,
+    # they are neither.
+    g = _guidance(goal_source=_FixedGoals([np.array([4.0, 2.0, 1.2])]))
+    ij = (20, 12)
+    top, below, above = _band_top_weights(g, ij)
+    assert math.isinf(top) and math.isfinite(below)
+    lo, hi = g.map.grid.center_of(np.array([[*ij, above], [*ij, above]]))
+    box = (lo - 0.05, hi + 0.05)
+    assert len(g._obstacles.obstacle_points_in_box(*box)) == 1
+    assert len(g.map.obstacle_points_in_box(*box)) == 0  # not in the map's O
+
+    t = _fly_to_explore(g)
+    nx, ny, nz = g.map.shape
+    seen = np.argwhere(np.ones((nx, ny, nz - above), dtype=bool)) + [0, 0, above]
+    g.map.set_state(seen, 1)  # everything above the band seen free
+    g.step(t + 1.0, _state(t + 1.0, HOME))
+    top, below, _ = _band_top_weights(g, ij)
+    assert math.isfinite(top) and math.isfinite(below)
+    assert len(g._obstacles.obstacle_points_in_box(*box)) == 0
+
+
+def test_unseen_space_above_the_band_can_be_turned_off() -> None:
+    import dataclasses
+
+    cfg = load_config("tactical-greedy")
+    cfg = dataclasses.replace(cfg, guidance=dataclasses.replace(
+        cfg.guidance, unseen_above_band_is_obstacle=False))
+    g = Guidance(cfg, BOUNDS, HOME)
+    top, below, _ = _band_top_weights(g, (20, 12))
+    assert math.isfinite(top) and math.isfinite(below)
+    with pytest.raises(ValueError, match="guidance.unseen_above_band_is_obstacle"):
+        dataclasses.replace(cfg.guidance, unseen_above_band_is_obstacle=1)

@@ -654,6 +654,13 @@ class VoxelMap:
 
     def obstacle_points_in_box(self, lo_m: np.ndarray, hi_m: np.ndarray) -> np.ndarray:
         """Centres (K, 3) [m] of the O voxels whose centre lies in the box ``lo_m``..``hi_m``."""
+        return self.points_in_box(lo_m, hi_m, OCCUPIED)
+
+    def points_in_box(self, lo_m: np.ndarray, hi_m: np.ndarray, state: int,
+                      layers: np.ndarray | None = None) -> np.ndarray:
+        """Centres (K, 3) [m] of the voxels in ``state`` (UNEXPLORED, FREE or OCCUPIED) whose
+        centre lies in the box ``lo_m``..``hi_m``; with ``layers`` (nz,) bool, only those of
+        the layers it marks."""
         grid = self.grid
         h = grid.voxel_size_m
         lo = np.clip(np.ceil((np.asarray(lo_m) - grid.origin) / h - 0.5), 0, grid.shape)
@@ -661,5 +668,7 @@ class VoxelMap:
         lo, hi = lo.astype(np.int64), hi.astype(np.int64)
         if np.any(hi <= lo):
             return np.zeros((0, 3))
-        block = self._state[lo[0] : hi[0], lo[1] : hi[1], lo[2] : hi[2]] == OCCUPIED
+        block = self._state[lo[0] : hi[0], lo[1] : hi[1], lo[2] : hi[2]] == state
+        if layers is not None:
+            block &= np.asarray(layers, dtype=bool)[None, None, lo[2] : hi[2]]
         return grid.center_of(np.argwhere(block) + lo)
