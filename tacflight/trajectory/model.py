@@ -24,7 +24,7 @@ acceleration, and hence everything recovered from them, do not depend on that ch
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 from scipy.linalg import expm
@@ -50,6 +50,10 @@ YAW_RATE = 13
 """Yaw rate ψ̇ in χ [rad/s]."""
 
 
+ZOH_CACHE_SIZE = 256
+"""Entries :meth:`LinearModel.zoh_at` keeps before it starts over."""
+
+
 @dataclass(frozen=True)
 class LinearModel:
     """The continuous linear model (9): ``a_cont`` Ã (14, 14), ``b_cont`` B̃ (14, 4).
@@ -60,6 +64,8 @@ class LinearModel:
 
     a_cont: np.ndarray
     b_cont: np.ndarray
+    _zoh_cache: dict[float, tuple[np.ndarray, np.ndarray]] = field(
+        default_factory=dict, init=False, repr=False, compare=False)
 
     @staticmethod
     def from_params(params: TrajectoryParams) -> LinearModel:
@@ -106,6 +112,22 @@ class LinearModel:
         rhs = target - chi @ self.feedback.T
         return np.linalg.solve(self.input_matrix, rhs.T).T
 
+    def zoh_at(self, tau_s: float) -> tuple[np.ndarray, np.ndarray]:
+        """:func:`zoh` of this model over ``tau_s`` [s], cached (read-only arrays): sampling a
+        trajectory at a fixed rate asks for the same few sub-step times again and again, and
+        each is a matrix exponential. The key is ``tau_s`` rounded to 1e-12 s; the cache is
+        cleared when it holds :data:`ZOH_CACHE_SIZE` entries."""
+        key = round(float(tau_s), 12)
+        hit = self._zoh_cache.get(key)
+        if hit is None:
+            if len(self._zoh_cache) >= ZOH_CACHE_SIZE:
+                self._zoh_cache.clear()
+            a, b = zoh(self.a_cont, self.b_cont, key)
+            a.setflags(write=False)
+            b.setflags(write=False)
+            hit = self._zoh_cache[key] = (a, b)
+        return hit
+
     def discretize(self, dt_s: float) -> DiscreteModel:
         """The zero-order-hold model (13) at step ``dt_s`` [s]."""
         a, b = zoh(self.a_cont, self.b_cont, dt_s)
@@ -116,7 +138,7 @@ class LinearModel:
         under the constant input ``lam`` (4,)."""
         out = np.empty((len(tau_s), N_STATES))
         for k, tau in enumerate(np.asarray(tau_s, dtype=float)):
-            a, b = zoh(self.a_cont, self.b_cont, float(tau))
+            a, b = self.zoh_at(float(tau))
             out[k] = a @ chi0 + b @ lam
         return out
 

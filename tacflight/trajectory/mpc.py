@@ -118,7 +118,6 @@ from tacflight.trajectory.model import (
     YAW,
     YAW_RATE,
     LinearModel,
-    zoh,
 )
 from tacflight.trajectory.obstacles import ObstacleQuery
 from tacflight.trajectory.reference import PathClock, WaypointPath, f_sat, final_acceleration
@@ -255,13 +254,9 @@ class MpcSolution:
         t = np.atleast_1d(np.asarray(t_s, dtype=float))
         j, tau = self._locate(t)
         chi = np.empty((len(t), N_STATES))
-        cache: dict[float, tuple[np.ndarray, np.ndarray]] = {}
         local = self.states - self.offset
         for k in range(len(t)):
-            key = round(float(tau[k]), 12)
-            if key not in cache:
-                cache[key] = zoh(self.model.a_cont, self.model.b_cont, key)
-            a, b = cache[key]
+            a, b = self.model.zoh_at(float(tau[k]))
             chi[k] = a @ local[j[k]] + b @ self.inputs[j[k]]
         snap, yaw_acc = self.model.highest_derivatives(chi, self.inputs[j])
         return chi + self.offset, snap, yaw_acc

@@ -143,3 +143,18 @@ def test_presets_load() -> None:
     assert tactical.trajectory.coast_blend < 1.0
     assert reckless.trajectory.coast_blend == 1.0
     assert tactical.vehicle == reckless.vehicle == load_config("vehicle/default").vehicle
+
+
+def test_zoh_at_is_zoh_and_is_cached() -> None:
+    from tacflight.trajectory.model import ZOH_CACHE_SIZE, zoh
+
+    model = LinearModel.from_params(load_config("tactical-greedy").trajectory)
+    a, b = model.zoh_at(0.037)
+    a_ref, b_ref = zoh(model.a_cont, model.b_cont, 0.037)
+    np.testing.assert_array_equal(a, a_ref)
+    np.testing.assert_array_equal(b, b_ref)
+    assert model.zoh_at(0.037)[0] is a  # the second call is a cache hit
+    assert not a.flags.writeable
+    for k in range(ZOH_CACHE_SIZE + 5):  # the cache starts over instead of growing
+        model.zoh_at(1e-3 * k)
+    assert len(model._zoh_cache) <= ZOH_CACHE_SIZE
