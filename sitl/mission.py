@@ -174,6 +174,10 @@ def run_mission(
     figures["exploration_rate_m3_per_s"] = explored_at_cov * voxel**3 / mt if mt else 0.0
     figures.update({
         "collisions": quad.collisions,
+        "collision_log": [
+            {"time_s": float(e.time_s), "position_enu_m": [float(v) for v in e.position_enu_m],
+             "kind": e.kind, "distance_m": float(e.distance_m), "speed_m_s": float(e.speed_m_s)}
+            for e in quad.collision_log],
         "landed": bool(quad.landed and guidance.phase is Phase.DONE),
         "landing_error_m": float(np.linalg.norm(quad.position_enu_m[:2] - home[:2])),
         "sim_time_s": t_end,
