@@ -126,6 +126,8 @@ class GuidanceCounters:
     """``MpcInfeasible`` (-> hold)."""
     state_resets: int = 0
     """MPC solves started from the measured state instead of the previous solution."""
+    unseen_holds: int = 0
+    """MPC solves whose horizon was cut short of unseen space (``stop_short_of_unseen``)."""
 
     def as_dict(self) -> dict[str, int]:
         """The counters as a plain dict."""
@@ -189,6 +191,7 @@ class Guidance:
         self._pred: np.ndarray | None = None
         self._setpoints: list[Setpoint] = []
         self._infeasible_run = 0
+        self._stalled_since: float | None = None
         self._hold_pos: np.ndarray | None = None
         self._hold_yaw = 0.0
         self._takeoff: dict[str, float] = {}
@@ -562,7 +565,31 @@ class Guidance:
         self._near_path = self._neighbourhood(self._vertices)
         self.counters.paths += 1
 
+    def _unseen_limit(self, t: float) -> float | None:
+        """The arc length along the path the MPC may plan to (``guidance.
+        stop_short_of_unseen``): ``trajectory.collision_radius_m`` before the first sample
+        (every half voxel, from the progress due now to as far as a horizon can reach) whose
+        voxel is unexplored (it may lie behind the progress due now: the follower then holds
+        where it is); None if there is none."""
+        follower, path = self._follower, self.path
+        assert follower is not None and path is not None
+        tp = self.config.trajectory
+        grid = self.map.grid
+        s_now = follower.progress_at(t)
+        reach = tp.horizon_steps * tp.dt_s * tp.max_speed_m_s + tp.collision_radius_m
+        s_to = min(path.length_m, s_now + reach)
+        samples = np.arange(s_now, s_to + 1e-9, 0.5 * grid.voxel_size_m)
+        if samples.size == 0:
+            return None
+        ijk = np.clip(grid.index_of(path.at(samples)), 0, np.asarray(grid.shape) - 1)
+        unseen = self._snapshot.state[ijk[:, 0], ijk[:, 1], ijk[:, 2]] == UNEXPLORED
+        if not unseen.any():
+            return None
+        first = float(samples[int(np.argmax(unseen))])
+        return first - tp.collision_radius_m
+
     def _clear_path(self) -> None:
+        self._stalled_since = None
         self.path = None
         self._follower = None
         self._vertices = None
@@ -579,6 +606,10 @@ class Guidance:
 
     def _path_done(self, t: float, pos: np.ndarray) -> bool:
         if self._follower is None or self.path is None:
+            return True
+        if self._stalled_since is not None and \
+                t - self._stalled_since >= self.params.unseen_stall_s:
+            self._stalled_since = None
             return True
         end = self.path.points_enu_m[-1]
         return self._follower.finished(t) and float(np.linalg.norm(pos - end)) < 0.5
@@ -615,8 +646,9 @@ class Guidance:
             if chi0 is not None:
                 self.counters.state_resets += 1
             chi0 = _chi_of_state(state)
+        limit = self._unseen_limit(t) if self.params.stop_short_of_unseen else None
         try:
-            sol = self._follower.plan(t, chi0, self._obstacles)
+            sol = self._follower.plan(t, chi0, self._obstacles, limit)
         except MpcInfeasible:
             self.counters.mpc_infeasible += 1
             self._infeasible_run += 1
@@ -629,6 +661,15 @@ class Guidance:
             return
         self._infeasible_run = 0
         self.counters.mpc_solves += 1
+        if self._follower.limited:
+            self.counters.unseen_holds += 1
+            slow = float(np.linalg.norm(state.vel_enu_m_s)) < 0.2
+            if not slow:
+                self._stalled_since = None
+            elif self._stalled_since is None:
+                self._stalled_since = t
+        else:
+            self._stalled_since = None
         self.solution = sol
         self.phase = self._resume
         self._hold_pos = None

@@ -838,20 +838,32 @@ class GuidanceParams:
     the clearance from space above the band until it has seen that space (from afar).
     Default true."""
 
+    stop_short_of_unseen: bool = True
+    """Every MPC horizon that would reach unseen space along the path ends at rest at least
+    ``trajectory.collision_radius_m`` short of it (the path's arc length to its first
+    unexplored voxel), so the vehicle can always stop in space it has seen: a forward camera
+    turned away from the direction of flight, or an occluded corner, can no longer bring an
+    obstacle into view too late to stop (measured: the reckless preset on generated world 18
+    at 1.6 m/s). Default true."""
+    unseen_stall_s: float = 2.0
+    """A vehicle held short of unseen space (``stop_short_of_unseen``) that has stood still
+    this long [s] gives its path up, as if done: the next goal is chosen (the camera cannot
+    see what it waits for, e.g. straight above). > 0. Default 2."""
+
     def __post_init__(self) -> None:
         p = "guidance"
         for name in ("replan_rate_hz", "setpoint_rate_hz", "takeoff_climb_speed_m_s",
                      "takeoff_tolerance_m", "scan_yaw_rate_rad_s", "land_speed_m_s",
                      "land_detect_s", "home_tolerance_m", "goal_timeout_s",
                      "state_reset_distance_m", "flight_floor_below_home_m",
-                     "flight_ceiling_above_home_m"):
+                     "flight_ceiling_above_home_m", "unseen_stall_s"):
             check_positive(f"{p}.{name}", getattr(self, name))
         check_nonnegative(f"{p}.initial_scan_rad", self.initial_scan_rad)
         check_nonnegative(f"{p}.planning_margin_m", self.planning_margin_m)
         _check_int(f"{p}.max_goal_retries", self.max_goal_retries, 1, MAX_ATTEMPTS)
-        if not isinstance(self.unseen_above_band_is_obstacle, bool):
-            _fail(f"{p}.unseen_above_band_is_obstacle",
-                  f"must be true or false, got {self.unseen_above_band_is_obstacle!r}")
+        for flag in ("unseen_above_band_is_obstacle", "stop_short_of_unseen"):
+            if not isinstance(getattr(self, flag), bool):
+                _fail(f"{p}.{flag}", f"must be true or false, got {getattr(self, flag)!r}")
 
 
 # --------------------------------------------------------------------------------------------

@@ -53,6 +53,13 @@ class _FixedGoals:
         return False
 
 
+def _see_free(g: Guidance, x_max: float) -> None:
+    """Mark every voxel whose centre lies west of ``x_max`` as seen free."""
+    ijk = np.argwhere(np.ones(g.map.shape, dtype=bool))
+    west = g.map.grid.center_of(ijk)[:, 0] < x_max
+    g.map.set_state(ijk[west], 1)
+
+
 def _fly_to_explore(g: Guidance) -> float:
     """Step a perfectly tracking vehicle through the take-off; returns the time."""
     t = 0.0
@@ -116,6 +123,7 @@ def test_return_and_land_after_coverage() -> None:
     # One goal away from home, then covered: the guidance flies there, back home and lands.
     goal = np.array([4.0, 2.6, 1.2])
     g = _guidance(goal_source=_FixedGoals([goal]))
+    _see_free(g, x_max=math.inf)  # a room it has seen: it flies there and back
     t = _fly_to_explore(g)
     pos = np.array([HOME[0], HOME[1], HOME[2]])
     vel = np.zeros(3)
@@ -225,7 +233,7 @@ def test_unseen_space_above_the_band_keeps_the_vehicle_a_clearance_below_it() ->
 
     t = _fly_to_explore(g)
     nx, ny, nz = g.map.shape
-    seen = np.argwhere(np.ones((nx, ny, nz - above), dtype=bool)) + [0, 0, above]
+    seen = np.argwhere(np.ones((nx, ny, nz - above), dtype=bool)) + np.array([0, 0, above])
     g.map.set_state(seen, 1)  # everything above the band seen free
     g.step(t + 1.0, _state(t + 1.0, HOME))
     top, below, _ = _band_top_weights(g, ij)
@@ -244,3 +252,44 @@ def test_unseen_space_above_the_band_can_be_turned_off() -> None:
     assert math.isfinite(top) and math.isfinite(below)
     with pytest.raises(ValueError, match="guidance.unseen_above_band_is_obstacle"):
         dataclasses.replace(cfg.guidance, unseen_above_band_is_obstacle=1)
+
+
+def _fly(g: Guidance, t: float, until_s: float) -> tuple[float, np.ndarray]:
+    """Step a perfectly tracking vehicle from home to ``until_s``; (t, farthest x)."""
+    pos, vel = HOME.copy(), np.zeros(3)
+    far_x = pos[0]
+    while t < until_s:
+        sp = g.step(t, _state(t, pos, vel))
+        pos = np.asarray(sp.position_enu_m, dtype=float).copy()
+        vel = np.asarray(sp.vel_enu_m_s, dtype=float).copy()
+        far_x = max(far_x, float(pos[0]))
+        t += 0.02
+    return t, np.array([far_x])
+
+
+@pytest.mark.parametrize("stop", [True, False])
+def test_the_vehicle_stops_short_of_unseen_space_then_gives_the_path_up(stop: bool) -> None:
+    # Seen free up to x = 3 m, unseen beyond, a goal at x = 5.5 m: the vehicle stops at least
+    # the MPC's collision radius short of the unseen space, stands, and gives the path up for
+    # the next goal; without the rule it flies into the unseen space.
+    import dataclasses
+
+    cfg = load_config("tactical-greedy")
+    cfg = dataclasses.replace(cfg, guidance=dataclasses.replace(
+        cfg.guidance, stop_short_of_unseen=stop))
+    goals = _FixedGoals([np.array([5.5, 1.5, 1.2]), np.array([1.5, 1.5, 1.2])])
+    g = Guidance(cfg, BOUNDS, HOME, goal_source=goals)
+    edge = 3.0
+    _see_free(g, x_max=edge)
+    t = _fly_to_explore(g)
+    t, far_x = _fly(g, t, t + 15.0)
+    radius = cfg.trajectory.collision_radius_m
+    if stop:
+        # short of it by the radius, to within the sampling of the path (half a voxel)
+        assert far_x[0] <= edge - radius + 0.5 * g.map.grid.voxel_size_m + 0.05
+        assert far_x[0] > edge - radius - 0.5  # it did fly up to the edge
+        assert g.counters.unseen_holds > 0
+        assert goals.calls >= 2  # gave the path up for the next goal
+    else:
+        assert far_x[0] > edge + 0.5
+        assert g.counters.unseen_holds == 0

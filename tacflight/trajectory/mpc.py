@@ -635,15 +635,17 @@ class TacticalMpc:
         raise error
 
     def plan(self, t_s: float, chi0: np.ndarray, path: WaypointPath, progress_m: float,
-             obstacles: ObstacleQuery) -> MpcSolution:
+             obstacles: ObstacleQuery, limit_m: float | None = None) -> MpcSolution:
         """Solve the MPC from state ``chi0`` at time ``t_s`` [s] along ``path``.
 
         ``chi0``: (14,) χ world ENU (r, ṙ, r̈, r⁽³⁾, ψ, ψ̇). ``progress_m``: s >= 0, the arc
         length along ``path`` the vehicle is due at now [m] (see
         :mod:`tacflight.trajectory.reference`; :class:`PathFollower` keeps this clock).
         ``obstacles``: the map (a :class:`tacflight.mapping.VoxelMap` or any
-        :class:`ObstacleQuery`). Raises :class:`MpcInfeasible` when no trajectory is found,
-        ``ValueError`` for malformed input.
+        :class:`ObstacleQuery`). ``limit_m``: the path counts as ending at this arc length
+        (addition: the guidance stops short of unseen space), so a horizon that reaches it
+        ends there at rest, as at the path's end. Raises :class:`MpcInfeasible` when no
+        trajectory is found, ``ValueError`` for malformed input.
         """
         p = self.params
         n_steps, nu_s = self.n_steps, p.path_stride
@@ -653,17 +655,23 @@ class TacticalMpc:
         if not (math.isfinite(progress_m) and progress_m >= 0):
             raise ValueError(f"progress_m must be a finite number >= 0, got {progress_m!r}")
         self.n_solves += 1
-        s0 = float(progress_m)
+        end_m = path.length_m
+        if limit_m is not None:
+            if not math.isfinite(limit_m):
+                raise ValueError(f"limit_m must be a finite number, got {limit_m!r}")
+            end_m = min(max(float(limit_m), 0.0), end_m)
+        s0 = min(float(progress_m), end_m)
         clock = self.clock_for(path)
         tau0 = float(clock.time_at(s0))
         stride_s = p.steps_per_stride * p.dt_s
 
         # --- the waypoints, yaw target, origin ----------------------------------------------
-        s_way = clock.s_at(tau0 + stride_s * np.arange(-1, nu_s + 2, dtype=float))
+        s_way = np.minimum(clock.s_at(tau0 + stride_s * np.arange(-1, nu_s + 2, dtype=float)),
+                           end_m)
         waypoints = path.at(s_way[1:-1])  # r̂_k … r̂_{k+ν_s}: (ν_s + 1, 3)
         s_end = float(s_way[-2])
         terminal = waypoints[nu_s]
-        at_end = s_end >= path.length_m - 1e-9
+        at_end = s_end >= end_m - 1e-9
         yaw0 = float(chi0[YAW])
         to_end = terminal[:2] - chi0[0:2]
         if float(np.hypot(*to_end)) > _YAW_TARGET_MIN_M:
@@ -699,7 +707,7 @@ class TacticalMpc:
         acc_end = np.zeros(3) if at_end else self._clip_terminal_accel(
             final_acceleration(path.at(s_way[-3]), terminal, following, dist_end, p))
 
-        s_steps = clock.s_at(tau0 + p.dt_s * np.arange(1, n_steps + 1))
+        s_steps = np.minimum(clock.s_at(tau0 + p.dt_s * np.arange(1, n_steps + 1)), end_m)
         seg_of_step = path.segment_index(s_steps)
         corridors: list[Corridor] = []
         step_corridor = np.empty(n_steps, dtype=int)
@@ -1022,16 +1030,35 @@ class PathFollower:
         self.path = path
         self.t0_s = float(t0_s)
         self.progress0_m = float(progress0_m)
+        self.held_s = 0.0
+        """Time [s] the clock has been held at a limit (:meth:`plan`)."""
+        self.limited = False
+        """Whether the last :meth:`plan` had its progress held at its limit."""
+        self._last_s = self.progress0_m
 
     def progress_at(self, t_s: float) -> float:
         """s at time ``t_s`` [s], [m]."""
         clock = self.mpc.clock_for(self.path)
-        tau = float(clock.time_at(self.progress0_m)) + float(t_s) - self.t0_s
+        tau = float(clock.time_at(self.progress0_m)) + float(t_s) - self.t0_s - self.held_s
         return float(clock.s_at(tau))
 
-    def plan(self, t_s: float, chi0: np.ndarray, obstacles: ObstacleQuery) -> MpcSolution:
-        """:meth:`TacticalMpc.plan` at the progress due at ``t_s``."""
-        return self.mpc.plan(t_s, chi0, self.path, self.progress_at(t_s), obstacles)
+    def plan(self, t_s: float, chi0: np.ndarray, obstacles: ObstacleQuery,
+             limit_m: float | None = None) -> MpcSolution:
+        """:meth:`TacticalMpc.plan` at the progress due at ``t_s``. With ``limit_m`` [m] the
+        path counts as ending there; progress due beyond it is held at it, or at the progress
+        of the previous plan if the limit lies behind that (the clock stops, never runs back,
+        and runs on once the limit moves on)."""
+        s = self.progress_at(t_s)
+        self.limited = False
+        if limit_m is not None and s > limit_m:
+            clock = self.mpc.clock_for(self.path)
+            target = min(s, max(float(limit_m), self._last_s, 0.0))
+            self.held_s += float(clock.time_at(s)) - float(clock.time_at(target))
+            s = self.progress_at(t_s)
+            limit_m = max(float(limit_m), s)
+            self.limited = True
+        self._last_s = s
+        return self.mpc.plan(t_s, chi0, self.path, s, obstacles, limit_m=limit_m)
 
     def finished(self, t_s: float) -> bool:
         """Whether the horizon's end has reached the path's end (the MPC now brings the vehicle

@@ -227,6 +227,35 @@ def test_path_end_brings_the_vehicle_to_rest() -> None:
     np.testing.assert_allclose(sol.states[-1, ACC], 0.0, atol=0.05)
 
 
+def test_a_limit_ends_the_horizon_at_rest_there_and_holds_the_clock() -> None:
+    # A 10 m straight path limited at 3 m: the vehicle, flying at speed, plans to stop at the
+    # limit (as at a path's end) and never beyond it; the progress clock is held there and
+    # runs on from the limit (not from where it would have been) once the limit is lifted.
+    path = WaypointPath(np.array([[0.0, 0.0, 1.2], [10.0, 0.0, 1.2]]))
+    mpc = TacticalMpc(RECKLESS, VEHICLE)
+    follower = PathFollower(mpc, path, 0.0)
+    chi = chi_from_kinematics([0.0, 0.0, 1.2])
+    t, period = 0.0, RECKLESS.replan_period_s
+    far = 0.0
+    for _ in range(80):
+        sol = follower.plan(t, chi, PointObstacles([]), limit_m=3.0)
+        far = max(far, float(sol.states[:, 0].max()))
+        t = round(t + period, 9)
+        chi = sol.state_at(t)
+    assert follower.limited and follower.held_s > 0.0
+    np.testing.assert_allclose(sol.states[-1, POS], [3.0, 0.0, 1.2], atol=0.05)
+    np.testing.assert_allclose(sol.states[-1, VEL], 0.0, atol=0.05)
+    assert far <= 3.0 + 0.05  # no plan ever passes the limit
+    assert abs(chi[0] - 3.0) < 0.1 and np.linalg.norm(chi[VEL]) < 0.1
+    assert follower.progress_at(t - period) == pytest.approx(3.0, abs=1e-6)  # held there
+    sol = follower.plan(t, chi, PointObstacles([]))  # lifted: on from the limit
+    assert not follower.limited
+    assert 3.0 <= follower.progress_at(t + period) < 3.0 + 2 * period * mpc.nominal_speed_m_s
+    assert float(sol.states[-1, 0]) > 3.5
+    with pytest.raises(ValueError, match="limit_m"):
+        mpc.plan(t, chi, path, 3.0, PointObstacles([]), limit_m=math.nan)
+
+
 # --------------------------------------------------------------------------------------------
 # Failures
 # --------------------------------------------------------------------------------------------
