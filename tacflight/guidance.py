@@ -128,6 +128,10 @@ class GuidanceCounters:
     """MPC solves started from the measured state instead of the previous solution."""
     unseen_holds: int = 0
     """MPC solves whose horizon was cut short of unseen space (``stop_short_of_unseen``)."""
+    look_arounds: int = 0
+    """Turns on the spot after standing held short of unseen space."""
+    creeps: int = 0
+    """Paths crept along into unseen space (held again after a look-around)."""
 
     def as_dict(self) -> dict[str, int]:
         """The counters as a plain dict."""
@@ -192,6 +196,12 @@ class Guidance:
         self._setpoints: list[Setpoint] = []
         self._infeasible_run = 0
         self._stalled_since: float | None = None
+        self._look: dict[str, float] = {}  # a look-around in progress (stall, first resort)
+        self._looked_at: np.ndarray | None = None  # where the last look-around was
+        self._creep: tuple[float, float] | None = None  # (t0, limit at t0): last resort
+        self._unseen_point: np.ndarray | None = None  # the first unseen point on the path
+        self._footprint = self._footprint_offsets()
+        self._clear_footprint_at_next_step = False
         self._hold_pos: np.ndarray | None = None
         self._hold_yaw = 0.0
         self._takeoff: dict[str, float] = {}
@@ -261,6 +271,7 @@ class Guidance:
             phase = Phase.EXPLORE
         self._pending_phase = phase
         self.phase = phase if phase in (Phase.LAND, Phase.DONE) else Phase.HOLD
+        self._clear_footprint_at_next_step = True
 
     def return_home(self) -> None:
         """Stop exploring and return to the home point (then land), from the next
@@ -309,6 +320,11 @@ class Guidance:
         if self.phase is Phase.DONE:
             return _kinematic_setpoint(t, pos - np.array([0.0, 0.0, 0.3]), np.zeros(3),
                                        state.euler_rad()[2], 0.0, self.config)
+        if self._clear_footprint_at_next_step or self._creep is not None:
+            self._clear_footprint_at_next_step = False
+            self._clear_footprint(pos)
+        if self._look:
+            return self._look_step(t, state)
         if self._replan_now or t >= self._next_replan_t:
             self._replan(t, state)
             if self.phase in (Phase.LAND, Phase.DONE):
@@ -565,6 +581,111 @@ class Guidance:
         self._near_path = self._neighbourhood(self._vertices)
         self.counters.paths += 1
 
+    def _on_stall(self, t: float, pos: np.ndarray) -> None:
+        """Held short of unseen space, standing still: first look around where we are (a turn
+        on the spot shows what the camera was turned away from); held again at the same
+        place after that, creep into the unseen space at ``guidance.creep_speed_m_s`` (what
+        a forward camera cannot see, straight above or below, no turn shows)."""
+        looked = self._looked_at
+        if (looked is None or float(np.linalg.norm(pos - looked)) > 0.5) and \
+                self._turn_can_show(pos):
+            self.counters.look_arounds += 1
+            self._looked_at = pos.copy()
+            self._look = {"t0": t}
+            return
+        if self._creep is None and self._follower is not None:
+            self.counters.creeps += 1
+            self._creep = (t, self._follower.progress_at(t))
+
+    def _look_step(self, t: float, state: VehicleState) -> Setpoint:
+        """One step of a look-around: turn ``guidance.initial_scan_rad`` (at least a full
+        turn) on the spot at the scan rate, then go on along the path (replanned if what was
+        seen blocks it)."""
+        gp = self.params
+        look = self._look
+        if "yaw0" not in look:
+            yaw0 = state.euler_rad()[2]
+            look["yaw0"] = yaw0
+            look["sign"] = 1.0
+            self._hold_pos = np.asarray(state.position_enu_m, dtype=float).copy()
+            point = self._unseen_point
+            if point is not None:  # turn the short way toward what it waits to see
+                d = np.asarray(point, dtype=float) - self._hold_pos
+                off = (math.atan2(d[1], d[0]) - yaw0 + math.pi) % (2.0 * math.pi) - math.pi
+                look["sign"] = -1.0 if off < 0.0 else 1.0
+            self._setpoints = []
+            self._pred = None
+        turned = gp.scan_yaw_rate_rad_s * (t - look["t0"])
+        if t >= look.get("next_check", -math.inf):  # the way ahead opened: stop turning
+            look["next_check"] = t + self._period
+            if self._follower is not None and self.path is not None and \
+                    self._snapshot.version != self.map.version:
+                self.map.distance_grid()
+                self._snapshot = copy.deepcopy(self.map)
+                self._obstacles = _SeenObstacles(self._snapshot, self._unseen_layers)
+            opened = self._follower is None or self._way_open(look["t0"])
+        else:
+            opened = False
+        if opened or turned >= max(gp.initial_scan_rad, 2.0 * math.pi):
+            self._look = {}
+            self._hold_yaw = look["yaw0"] + look["sign"] * turned
+            if self._follower is not None:  # the path's clock stood still meanwhile
+                self._follower.held_s += t - look["t0"]
+            self._replan_now = True  # the path stays unless what was seen blocks it
+            self._mpc_t0, self._mpc_n = t, 0
+            return self.step(t, state)
+        assert self._hold_pos is not None
+        sign = look["sign"]
+        return _kinematic_setpoint(t, self._hold_pos, np.zeros(3), look["yaw0"] + sign * turned,
+                                   sign * gp.scan_yaw_rate_rad_s, self.config)
+
+    def _turn_can_show(self, pos: np.ndarray) -> bool:
+        """Whether the first unseen point on the path lies within the camera's vertical field
+        of view from ``pos`` (then a turn on the spot can show it; straight above or below,
+        no turn does)."""
+        point = self._unseen_point
+        if point is None:
+            return True
+        d = np.asarray(point, dtype=float) - pos
+        half = math.radians(self.config.camera.vfov_deg) / 2.0
+        return abs(float(d[2])) <= math.tan(half) * float(np.hypot(d[0], d[1]))
+
+    def _way_open(self, t_held: float) -> bool:
+        """Whether the path ahead of the progress held at ``t_held`` is seen for at least a
+        stopping distance plus the collision radius (the end of a look-around)."""
+        assert self._follower is not None and self.path is not None
+        limit = self._unseen_limit(t_held)
+        if limit is None:
+            return True
+        tp = self.config.trajectory
+        stop_m = tp.max_speed_m_s ** 2 / (2.0 * tp.path_accel_m_s2)
+        return limit >= min(self._follower.progress_at(t_held) + stop_m, self.path.length_m)
+
+    def _footprint_offsets(self) -> np.ndarray:
+        """Voxel offsets (K, 3) whose centres lie within the vehicle's radius
+        (``planning.vehicle_radius_m``) of a voxel centre."""
+        h = self.map.grid.voxel_size_m
+        r = self.config.planning.vehicle_radius_m
+        n = math.ceil(r / h)
+        o = np.arange(-n, n + 1)
+        ijk = np.stack(np.meshgrid(o, o, o, indexing="ij"), axis=-1).reshape(-1, 3)
+        return ijk[np.linalg.norm(ijk * h, axis=1) <= r + 1e-9]
+
+    def _clear_footprint(self, pos: np.ndarray) -> None:
+        """The space the vehicle occupies is free: its unexplored voxels there become FREE
+        (done on resuming in the air, from a checkpoint that may predate the last views, so
+        the vehicle is not boxed in by unseen space it stands in; and while creeping, so the
+        way it crept is seen free on the way back)."""
+        grid = self.map.grid
+        here = grid.index_of(np.asarray(pos, dtype=float).reshape(1, 3))[0]
+        ijk = here + self._footprint
+        ijk = ijk[grid.in_bounds(ijk)]
+        if ijk.size == 0:
+            return
+        unseen = self.map.state[ijk[:, 0], ijk[:, 1], ijk[:, 2]] == UNEXPLORED
+        if unseen.any():
+            self.map.set_state(ijk[unseen], FREE)
+
     def _unseen_limit(self, t: float) -> float | None:
         """The arc length along the path the MPC may plan to (``guidance.
         stop_short_of_unseen``): ``trajectory.collision_radius_m`` before the first sample
@@ -584,12 +705,20 @@ class Guidance:
         ijk = np.clip(grid.index_of(path.at(samples)), 0, np.asarray(grid.shape) - 1)
         unseen = self._snapshot.state[ijk[:, 0], ijk[:, 1], ijk[:, 2]] == UNEXPLORED
         if not unseen.any():
+            self._creep = None
             return None
-        first = float(samples[int(np.argmax(unseen))])
-        return first - tp.collision_radius_m
+        k = int(np.argmax(unseen))
+        first = float(samples[k])
+        self._unseen_point = path.at(samples[k:k + 1])[0]
+        limit = first - tp.collision_radius_m
+        if self._creep is not None:
+            t0, s0 = self._creep
+            limit = max(limit, s0 + self.params.creep_speed_m_s * (t - t0))
+        return limit
 
     def _clear_path(self) -> None:
         self._stalled_since = None
+        self._creep = None
         self.path = None
         self._follower = None
         self._vertices = None
@@ -610,7 +739,7 @@ class Guidance:
         if self._stalled_since is not None and \
                 t - self._stalled_since >= self.params.unseen_stall_s:
             self._stalled_since = None
-            return True
+            self._on_stall(t, pos)
         end = self.path.points_enu_m[-1]
         return self._follower.finished(t) and float(np.linalg.norm(pos - end)) < 0.5
 

@@ -845,10 +845,17 @@ class GuidanceParams:
     turned away from the direction of flight, or an occluded corner, can no longer bring an
     obstacle into view too late to stop (measured: the reckless preset on generated world 18
     at 1.6 m/s). Default true."""
-    unseen_stall_s: float = 2.0
+    unseen_stall_s: float = 1.0
     """A vehicle held short of unseen space (``stop_short_of_unseen``) that has stood still
-    this long [s] gives its path up, as if done: the next goal is chosen (the camera cannot
-    see what it waits for, e.g. straight above). > 0. Default 2."""
+    this long [s] turns on the spot (the short way toward what it waits to see, at
+    ``scan_yaw_rate_rad_s``, until the way ahead is seen or after ``initial_scan_rad``, at
+    least a full turn) to look around, then goes on; held again at the same place
+    (the camera cannot see what it waits for: straight above or below) it creeps on at
+    ``creep_speed_m_s``. > 0. Default 1."""
+    creep_speed_m_s: float = 0.3
+    """Speed [m/s] at which the limit of ``stop_short_of_unseen`` moves into unseen space
+    when looking around did not open the way (the last resort, so the mission goes on). > 0.
+    Default 0.3."""
 
     def __post_init__(self) -> None:
         p = "guidance"
@@ -856,7 +863,7 @@ class GuidanceParams:
                      "takeoff_tolerance_m", "scan_yaw_rate_rad_s", "land_speed_m_s",
                      "land_detect_s", "home_tolerance_m", "goal_timeout_s",
                      "state_reset_distance_m", "flight_floor_below_home_m",
-                     "flight_ceiling_above_home_m", "unseen_stall_s"):
+                     "flight_ceiling_above_home_m", "unseen_stall_s", "creep_speed_m_s"):
             check_positive(f"{p}.{name}", getattr(self, name))
         check_nonnegative(f"{p}.initial_scan_rad", self.initial_scan_rad)
         check_nonnegative(f"{p}.planning_margin_m", self.planning_margin_m)

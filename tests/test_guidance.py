@@ -254,42 +254,66 @@ def test_unseen_space_above_the_band_can_be_turned_off() -> None:
         dataclasses.replace(cfg.guidance, unseen_above_band_is_obstacle=1)
 
 
-def _fly(g: Guidance, t: float, until_s: float) -> tuple[float, np.ndarray]:
-    """Step a perfectly tracking vehicle from home to ``until_s``; (t, farthest x)."""
+def _fly(g: Guidance, t: float, until_s: float) -> tuple[float, list[tuple[float, ...]]]:
+    """Step a perfectly tracking vehicle from home to ``until_s``; (t, [(t, x, speed, yaw
+    rate)])."""
     pos, vel = HOME.copy(), np.zeros(3)
-    far_x = pos[0]
+    trace = []
     while t < until_s:
         sp = g.step(t, _state(t, pos, vel))
         pos = np.asarray(sp.position_enu_m, dtype=float).copy()
         vel = np.asarray(sp.vel_enu_m_s, dtype=float).copy()
-        far_x = max(far_x, float(pos[0]))
+        trace.append((t, float(pos[0]), float(np.linalg.norm(vel)), float(sp.yaw_rate_rad_s)))
         t += 0.02
-    return t, np.array([far_x])
+    return t, trace
 
 
 @pytest.mark.parametrize("stop", [True, False])
-def test_the_vehicle_stops_short_of_unseen_space_then_gives_the_path_up(stop: bool) -> None:
-    # Seen free up to x = 3 m, unseen beyond, a goal at x = 5.5 m: the vehicle stops at least
-    # the MPC's collision radius short of the unseen space, stands, and gives the path up for
-    # the next goal; without the rule it flies into the unseen space.
+def test_the_vehicle_stops_short_of_unseen_space_looks_around_then_creeps(stop: bool) -> None:
+    # Seen free up to x = 3 m, unseen beyond (no camera here: nothing new is ever seen), a
+    # goal at x = 5.5 m: the vehicle stops the MPC's collision radius short of the unseen
+    # space, stands, turns on the spot, stops again and then creeps on at the creep speed.
+    # Without the rule it flies into the unseen space at speed.
     import dataclasses
 
     cfg = load_config("tactical-greedy")
     cfg = dataclasses.replace(cfg, guidance=dataclasses.replace(
         cfg.guidance, stop_short_of_unseen=stop))
-    goals = _FixedGoals([np.array([5.5, 1.5, 1.2]), np.array([1.5, 1.5, 1.2])])
-    g = Guidance(cfg, BOUNDS, HOME, goal_source=goals)
+    g = Guidance(cfg, BOUNDS, HOME, goal_source=_FixedGoals([np.array([5.5, 1.5, 1.2])]))
     edge = 3.0
     _see_free(g, x_max=edge)
     t = _fly_to_explore(g)
-    t, far_x = _fly(g, t, t + 15.0)
+    t, trace = _fly(g, t, t + 40.0)
+    _times, xs, speeds, yaw_rates = (np.array(v) for v in zip(*trace, strict=True))
     radius = cfg.trajectory.collision_radius_m
-    if stop:
-        # short of it by the radius, to within the sampling of the path (half a voxel)
-        assert far_x[0] <= edge - radius + 0.5 * g.map.grid.voxel_size_m + 0.05
-        assert far_x[0] > edge - radius - 0.5  # it did fly up to the edge
-        assert g.counters.unseen_holds > 0
-        assert goals.calls >= 2  # gave the path up for the next goal
-    else:
-        assert far_x[0] > edge + 0.5
+    beyond = xs > edge - radius + 0.5 * g.map.grid.voxel_size_m + 0.05
+    if not stop:
+        assert xs.max() > edge + 0.5 and speeds[xs > edge].max() > 0.6
         assert g.counters.unseen_holds == 0
+        return
+    assert g.counters.unseen_holds > 0
+    assert g.counters.look_arounds == 1 and g.counters.creeps == 1
+    turning = np.nonzero(np.abs(yaw_rates) > 0.5 * cfg.guidance.scan_yaw_rate_rad_s)[0]
+    assert turning.size  # it looked around ...
+    # ... before it went past the stop (to within the sampling of the path, half a voxel)
+    assert not beyond[: turning[0] + 1].any()
+    assert beyond.any() and xs.max() > edge + 0.5  # then it crept on into unseen space
+    out = slice(0, int(np.argmax(xs)))  # (on the way back, through its own footprint, not)
+    assert speeds[out][xs[out] > edge].max() <= cfg.guidance.creep_speed_m_s + 0.1
+
+
+def test_the_space_the_vehicle_occupies_is_marked_free() -> None:
+    # A vehicle resumed in the air in unseen space is not boxed in by the space it occupies:
+    # its footprint (the voxels within its radius) becomes FREE, and nothing else does; O
+    # voxels stay O.
+    g = _guidance()
+    here = np.array([3.0, 2.0, 1.5])
+    ijk = g.map.grid.index_of(here.reshape(1, 3))
+    g.map.set_state(ijk + np.array([[1, 0, 0]]), OCCUPIED)
+    g.restore(g.map.state, Phase.EXPLORE)
+    g.step(50.0, _state(50.0, here))
+    centres = g.map.grid.center_of(np.argwhere(g.map.explored))
+    near = np.linalg.norm(centres - g.map.grid.center_of(ijk), axis=1)
+    assert near.max() <= g.config.planning.vehicle_radius_m + 1e-9
+    assert len(centres) == len(g._footprint)
+    assert g.map.state[tuple((ijk + np.array([1, 0, 0]))[0])] == OCCUPIED
