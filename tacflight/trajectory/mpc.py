@@ -783,14 +783,20 @@ class TacticalMpc:
             self._rho = None  # OSQP moved ρ itself, to a value it does not report
         status_val = int(info.status_val)
         status_name = osqp.SolverStatus(status_val).name
+        z = np.asarray(res.x, dtype=float)
+        # At the iteration limit the last iterate is often a good trajectory that OSQP's own
+        # (tight) tolerances did not certify yet: it goes through the same check below, which
+        # re-simulates it exactly, and is used only if every constraint holds.
+        last_iterate = (status_val == int(osqp.SolverStatus.OSQP_MAX_ITER_REACHED)
+                        and z.shape == (self.n_vars,) and bool(np.all(np.isfinite(z))))
         if status_val not in (int(osqp.SolverStatus.OSQP_SOLVED),
-                              int(osqp.SolverStatus.OSQP_SOLVED_INACCURATE)):
+                              int(osqp.SolverStatus.OSQP_SOLVED_INACCURATE)) and \
+                not last_iterate:
             self.reset()
             reason = _STATUS_REASONS.get(status_name, f"OSQP failed ({status_name})")
             raise MpcInfeasible(reason, status_name)
 
         # --- re-simulate, check, recover ----------------------------------------------------
-        z = np.asarray(res.x, dtype=float)
         lam = z[: _NZ * n_steps].reshape(n_steps, _NZ)[:, N_STATES:]
         local = self._simulate(x0, lam)
         z_sim = np.concatenate([np.hstack([local[:-1], lam]).ravel(), local[-1]])
@@ -800,8 +806,10 @@ class TacticalMpc:
         worst = float(viol[worst_row])
         if not math.isfinite(worst) or worst > self._row_tol[worst_row]:
             self.reset()
+            prefix = (_STATUS_REASONS[status_name] + ", and its last iterate"
+                      if last_iterate else "the solution")
             raise MpcInfeasible(
-                f"the solution breaks the constraint {self.describe_row(worst_row)} by "
+                f"{prefix} breaks the constraint {self.describe_row(worst_row)} by "
                 f"{worst:.3g} (OSQP status {status_name})", status_name)
 
         lam_ext = np.vstack([lam, lam[-1:]])
