@@ -47,9 +47,10 @@ from pathlib import Path
 from typing import Any, Protocol
 
 import numpy as np
+from scipy import ndimage
 
 from tacflight.exploration import GoalSelector
-from tacflight.mapping import FREE, OCCUPIED, VoxelMap
+from tacflight.mapping import FREE, OCCUPIED, UNEXPLORED, VoxelMap
 from tacflight.messages import DepthFrame, Pose, Setpoint, VehicleState, quat_from_euler
 from tacflight.params import Config, MapParams
 from tacflight.planning import GoalUnreachable, LpaStarPlanner, PlanTimeout, StartOccupied
@@ -125,6 +126,12 @@ class GuidanceCounters:
     """``MpcInfeasible`` (-> hold)."""
     state_resets: int = 0
     """MPC solves started from the measured state instead of the previous solution."""
+    unseen_holds: int = 0
+    """MPC solves whose horizon was cut short of unseen space (``stop_short_of_unseen``)."""
+    look_arounds: int = 0
+    """Turns on the spot after standing held short of unseen space."""
+    creeps: int = 0
+    """Paths crept along into unseen space (held again after a look-around)."""
 
     def as_dict(self) -> dict[str, int]:
         """The counters as a plain dict."""
@@ -157,6 +164,10 @@ class Guidance:
         zc = self.map.grid.centers()[2]
         self._out_of_band = ((zc < self.home_enu_m[2] - self.params.flight_floor_below_home_m)
                              | (zc > self.home_enu_m[2] + self.params.flight_ceiling_above_home_m))
+        self._unseen_layers, self._unseen_ball = self._unseen_geometry()
+        self._unseen_zone = np.zeros(self.map.shape, dtype=bool)
+        self._unseen_version = -1
+        self._update_unseen_zone()
         self.planner.update_map(self._banded(self.map.distance_grid()), None)
         self.counters = GuidanceCounters()
         self.phase = Phase.TAKEOFF
@@ -171,6 +182,7 @@ class Guidance:
         self._resume = Phase.EXPLORE
         self._pending_o: list[np.ndarray] = []
         self._snapshot: VoxelMap = copy.deepcopy(self.map)
+        self._obstacles = _SeenObstacles(self._snapshot, self._unseen_layers)
         self._next_replan_t = -math.inf
         self._replan_now = False
         self._mpc_t0 = 0.0
@@ -183,6 +195,13 @@ class Guidance:
         self._pred: np.ndarray | None = None
         self._setpoints: list[Setpoint] = []
         self._infeasible_run = 0
+        self._stalled_since: float | None = None
+        self._look: dict[str, float] = {}  # a look-around in progress (stall, first resort)
+        self._looked_at: np.ndarray | None = None  # where the last look-around was
+        self._creep: tuple[float, float] | None = None  # (t0, limit at t0): last resort
+        self._unseen_point: np.ndarray | None = None  # the first unseen point on the path
+        self._footprint = self._footprint_offsets()
+        self._clear_footprint_at_next_step = False
         self._hold_pos: np.ndarray | None = None
         self._hold_yaw = 0.0
         self._takeoff: dict[str, float] = {}
@@ -252,6 +271,7 @@ class Guidance:
             phase = Phase.EXPLORE
         self._pending_phase = phase
         self.phase = phase if phase in (Phase.LAND, Phase.DONE) else Phase.HOLD
+        self._clear_footprint_at_next_step = True
 
     def return_home(self) -> None:
         """Stop exploring and return to the home point (then land), from the next
@@ -300,6 +320,11 @@ class Guidance:
         if self.phase is Phase.DONE:
             return _kinematic_setpoint(t, pos - np.array([0.0, 0.0, 0.3]), np.zeros(3),
                                        state.euler_rad()[2], 0.0, self.config)
+        if self._clear_footprint_at_next_step or self._creep is not None:
+            self._clear_footprint_at_next_step = False
+            self._clear_footprint(pos)
+        if self._look:
+            return self._look_step(t, state)
         if self._replan_now or t >= self._next_replan_t:
             self._replan(t, state)
             if self.phase in (Phase.LAND, Phase.DONE):
@@ -389,13 +414,61 @@ class Guidance:
             out = np.array(d)
         band = self._out_of_band
         out[:, :, band] = np.minimum(out[:, :, band], 1e-3)
+        zone = self._unseen_zone
+        out[zone] = np.minimum(out[zone], 1e-3)
         return out
+
+    def _unseen_geometry(self) -> tuple[np.ndarray, np.ndarray]:
+        """The layers (nz,) bool whose unexplored voxels count as O (those above the flight
+        band, with ``guidance.unseen_above_band_is_obstacle``), and the ball (odd, odd, odd)
+        bool of the voxel offsets nearer to a voxel's centre than the planner's clearance
+        (``planning.clearance_m`` plus ``guidance.planning_margin_m``)."""
+        grid = self.map.grid
+        h = grid.voxel_size_m
+        zc = grid.centers()[2]
+        if not self.params.unseen_above_band_is_obstacle:
+            return np.zeros(zc.shape, dtype=bool), np.ones((1, 1, 1), dtype=bool)
+        layers = zc > self.home_enu_m[2] + self.params.flight_ceiling_above_home_m
+        clearance = self.config.planning.clearance_m + self.params.planning_margin_m
+        r = math.ceil(clearance / h)
+        o = np.arange(-r, r + 1)
+        i, j, k = np.meshgrid(o, o, o, indexing="ij")
+        ball = (i * i + j * j + k * k) * (h * h) < clearance * clearance - 1e-9
+        return layers, ball
+
+    def _update_unseen_zone(self) -> np.ndarray:
+        """Bring the zone of flight-band voxels nearer than the planner's clearance to a
+        counted unseen voxel up to the map; return the flat indices of the voxels that entered
+        or left it."""
+        self._unseen_version = self.map.version
+        counted = np.nonzero(self._unseen_layers)[0]
+        in_band = np.nonzero(~self._out_of_band)[0]
+        if counted.size == 0 or in_band.size == 0:
+            return np.zeros(0, dtype=np.int64)
+        r = self._unseen_ball.shape[2] // 2
+        # Only band layers within r of a counted layer can be in the zone.
+        k0 = max(int(in_band[0]), int(counted[0]) - r)
+        k1 = min(int(in_band[-1]) + 1, int(counted[-1]) + 1 + r)
+        zone = np.zeros(self.map.shape, dtype=bool)
+        if k1 > k0:
+            a, b = max(k0 - r, 0), min(k1 + r, self.map.shape[2])
+            unseen = (self.map.state[:, :, a:b] == UNEXPLORED) & self._unseen_layers[a:b]
+            if unseen.any():
+                grown = ndimage.binary_dilation(unseen, structure=self._unseen_ball)
+                zone[:, :, k0:k1] = grown[:, :, k0 - a:k1 - a]
+        changed = np.flatnonzero(zone != self._unseen_zone)
+        self._unseen_zone = zone
+        return changed
 
     def _replan(self, t: float, state: VehicleState) -> None:
         gp = self.params
         self._next_replan_t = t + 1.0 / gp.replan_rate_hz
         self._replan_now = False
         self.counters.replans += 1
+        if self._unseen_version != self.map.version:
+            zone_changed = self._update_unseen_zone()
+            if zone_changed.size:
+                self._pending_o.append(zone_changed)
         if self._pending_o:
             changed = np.unique(np.concatenate(self._pending_o))
             self._pending_o.clear()
@@ -403,6 +476,7 @@ class Guidance:
         if self._snapshot.version != self.map.version:
             self.map.distance_grid()  # computed once, carried into the copy
             self._snapshot = copy.deepcopy(self.map)
+            self._obstacles = _SeenObstacles(self._snapshot, self._unseen_layers)
         pos = np.asarray(state.position_enu_m, dtype=float)
         mission = self._resume
         if mission is Phase.RETURN:
@@ -507,7 +581,144 @@ class Guidance:
         self._near_path = self._neighbourhood(self._vertices)
         self.counters.paths += 1
 
+    def _on_stall(self, t: float, pos: np.ndarray) -> None:
+        """Held short of unseen space, standing still: first look around where we are (a turn
+        on the spot shows what the camera was turned away from); held again at the same
+        place after that, creep into the unseen space at ``guidance.creep_speed_m_s`` (what
+        a forward camera cannot see, straight above or below, no turn shows)."""
+        looked = self._looked_at
+        if (looked is None or float(np.linalg.norm(pos - looked)) > 0.5) and \
+                self._turn_can_show(pos):
+            self.counters.look_arounds += 1
+            self._looked_at = pos.copy()
+            self._look = {"t0": t}
+            return
+        if self._creep is None and self._follower is not None:
+            self.counters.creeps += 1
+            self._creep = (t, self._follower.progress_at(t))
+
+    def _look_step(self, t: float, state: VehicleState) -> Setpoint:
+        """One step of a look-around: turn ``guidance.initial_scan_rad`` (at least a full
+        turn) on the spot at the scan rate, then go on along the path (replanned if what was
+        seen blocks it)."""
+        gp = self.params
+        look = self._look
+        if "yaw0" not in look:
+            yaw0 = state.euler_rad()[2]
+            look["yaw0"] = yaw0
+            look["sign"] = 1.0
+            self._hold_pos = np.asarray(state.position_enu_m, dtype=float).copy()
+            point = self._unseen_point
+            if point is not None:  # turn the short way toward what it waits to see
+                d = np.asarray(point, dtype=float) - self._hold_pos
+                off = (math.atan2(d[1], d[0]) - yaw0 + math.pi) % (2.0 * math.pi) - math.pi
+                look["sign"] = -1.0 if off < 0.0 else 1.0
+            self._setpoints = []
+            self._pred = None
+        turned = gp.scan_yaw_rate_rad_s * (t - look["t0"])
+        if t >= look.get("next_check", -math.inf):  # the way ahead opened: stop turning
+            look["next_check"] = t + self._period
+            if self._follower is not None and self.path is not None and \
+                    self._snapshot.version != self.map.version:
+                self.map.distance_grid()
+                self._snapshot = copy.deepcopy(self.map)
+                self._obstacles = _SeenObstacles(self._snapshot, self._unseen_layers)
+            opened = self._follower is None or self._way_open(look["t0"])
+        else:
+            opened = False
+        if opened or turned >= max(gp.initial_scan_rad, 2.0 * math.pi):
+            self._look = {}
+            self._hold_yaw = look["yaw0"] + look["sign"] * turned
+            if self._follower is not None:  # the path's clock stood still meanwhile
+                self._follower.held_s += t - look["t0"]
+            self._replan_now = True  # the path stays unless what was seen blocks it
+            self._mpc_t0, self._mpc_n = t, 0
+            return self.step(t, state)
+        assert self._hold_pos is not None
+        sign = look["sign"]
+        return _kinematic_setpoint(t, self._hold_pos, np.zeros(3), look["yaw0"] + sign * turned,
+                                   sign * gp.scan_yaw_rate_rad_s, self.config)
+
+    def _turn_can_show(self, pos: np.ndarray) -> bool:
+        """Whether the first unseen point on the path lies within the camera's vertical field
+        of view from ``pos`` (then a turn on the spot can show it; straight above or below,
+        no turn does)."""
+        point = self._unseen_point
+        if point is None:
+            return True
+        d = np.asarray(point, dtype=float) - pos
+        half = math.radians(self.config.camera.vfov_deg) / 2.0
+        return abs(float(d[2])) <= math.tan(half) * float(np.hypot(d[0], d[1]))
+
+    def _way_open(self, t_held: float) -> bool:
+        """Whether the path ahead of the progress held at ``t_held`` is seen for at least a
+        stopping distance plus the collision radius (the end of a look-around)."""
+        assert self._follower is not None and self.path is not None
+        limit = self._unseen_limit(t_held)
+        if limit is None:
+            return True
+        tp = self.config.trajectory
+        stop_m = tp.max_speed_m_s ** 2 / (2.0 * tp.path_accel_m_s2)
+        return limit >= min(self._follower.progress_at(t_held) + stop_m, self.path.length_m)
+
+    def _footprint_offsets(self) -> np.ndarray:
+        """Voxel offsets (K, 3) whose centres lie within the vehicle's radius
+        (``planning.vehicle_radius_m``) of a voxel centre."""
+        h = self.map.grid.voxel_size_m
+        r = self.config.planning.vehicle_radius_m
+        n = math.ceil(r / h)
+        o = np.arange(-n, n + 1)
+        ijk = np.stack(np.meshgrid(o, o, o, indexing="ij"), axis=-1).reshape(-1, 3)
+        return ijk[np.linalg.norm(ijk * h, axis=1) <= r + 1e-9]
+
+    def _clear_footprint(self, pos: np.ndarray) -> None:
+        """The space the vehicle occupies is free: its unexplored voxels there become FREE
+        (done on resuming in the air, from a checkpoint that may predate the last views, so
+        the vehicle is not boxed in by unseen space it stands in; and while creeping, so the
+        way it crept is seen free on the way back)."""
+        grid = self.map.grid
+        here = grid.index_of(np.asarray(pos, dtype=float).reshape(1, 3))[0]
+        ijk = here + self._footprint
+        ijk = ijk[grid.in_bounds(ijk)]
+        if ijk.size == 0:
+            return
+        unseen = self.map.state[ijk[:, 0], ijk[:, 1], ijk[:, 2]] == UNEXPLORED
+        if unseen.any():
+            self.map.set_state(ijk[unseen], FREE)
+
+    def _unseen_limit(self, t: float) -> float | None:
+        """The arc length along the path the MPC may plan to (``guidance.
+        stop_short_of_unseen``): ``trajectory.collision_radius_m`` before the first sample
+        (every half voxel, from the progress due now to as far as a horizon can reach) whose
+        voxel is unexplored (it may lie behind the progress due now: the follower then holds
+        where it is); None if there is none."""
+        follower, path = self._follower, self.path
+        assert follower is not None and path is not None
+        tp = self.config.trajectory
+        grid = self.map.grid
+        s_now = follower.progress_at(t)
+        reach = tp.horizon_steps * tp.dt_s * tp.max_speed_m_s + tp.collision_radius_m
+        s_to = min(path.length_m, s_now + reach)
+        samples = np.arange(s_now, s_to + 1e-9, 0.5 * grid.voxel_size_m)
+        if samples.size == 0:
+            return None
+        ijk = np.clip(grid.index_of(path.at(samples)), 0, np.asarray(grid.shape) - 1)
+        unseen = self._snapshot.state[ijk[:, 0], ijk[:, 1], ijk[:, 2]] == UNEXPLORED
+        if not unseen.any():
+            self._creep = None
+            return None
+        k = int(np.argmax(unseen))
+        first = float(samples[k])
+        self._unseen_point = path.at(samples[k:k + 1])[0]
+        limit = first - tp.collision_radius_m
+        if self._creep is not None:
+            t0, s0 = self._creep
+            limit = max(limit, s0 + self.params.creep_speed_m_s * (t - t0))
+        return limit
+
     def _clear_path(self) -> None:
+        self._stalled_since = None
+        self._creep = None
         self.path = None
         self._follower = None
         self._vertices = None
@@ -525,6 +736,10 @@ class Guidance:
     def _path_done(self, t: float, pos: np.ndarray) -> bool:
         if self._follower is None or self.path is None:
             return True
+        if self._stalled_since is not None and \
+                t - self._stalled_since >= self.params.unseen_stall_s:
+            self._stalled_since = None
+            self._on_stall(t, pos)
         end = self.path.points_enu_m[-1]
         return self._follower.finished(t) and float(np.linalg.norm(pos - end)) < 0.5
 
@@ -560,8 +775,9 @@ class Guidance:
             if chi0 is not None:
                 self.counters.state_resets += 1
             chi0 = _chi_of_state(state)
+        limit = self._unseen_limit(t) if self.params.stop_short_of_unseen else None
         try:
-            sol = self._follower.plan(t, chi0, self._snapshot)
+            sol = self._follower.plan(t, chi0, self._obstacles, limit)
         except MpcInfeasible:
             self.counters.mpc_infeasible += 1
             self._infeasible_run += 1
@@ -574,6 +790,15 @@ class Guidance:
             return
         self._infeasible_run = 0
         self.counters.mpc_solves += 1
+        if self._follower.limited:
+            self.counters.unseen_holds += 1
+            slow = float(np.linalg.norm(state.vel_enu_m_s)) < 0.2
+            if not slow:
+                self._stalled_since = None
+            elif self._stalled_since is None:
+                self._stalled_since = t
+        else:
+            self._stalled_since = None
         self.solution = sol
         self.phase = self._resume
         self._hold_pos = None
@@ -612,6 +837,31 @@ class Guidance:
 # --------------------------------------------------------------------------------------------
 # Helpers
 # --------------------------------------------------------------------------------------------
+
+
+class _SeenObstacles:
+    """The obstacle query the MPC sees: the map snapshot's O, plus (for the collision
+    constraints (17) only) the unexplored voxels above the flight band (``guidance.
+    unseen_above_band_is_obstacle``); r_O and d2(·, O) of the tactical terms stay O's."""
+
+    def __init__(self, snapshot: VoxelMap, layers: np.ndarray) -> None:
+        self._map = snapshot
+        self._layers = layers
+        self._any = bool(layers.any())
+        self.version = snapshot.version
+
+    def obstacle_points_in_box(self, lo_m: np.ndarray, hi_m: np.ndarray) -> np.ndarray:
+        points = self._map.obstacle_points_in_box(lo_m, hi_m)
+        if not self._any:
+            return points
+        unseen = self._map.points_in_box(lo_m, hi_m, UNEXPLORED, self._layers)
+        return np.concatenate([points, unseen]) if len(unseen) else points
+
+    def nearest_obstacle_point(self, points_m: np.ndarray) -> np.ndarray:
+        return self._map.nearest_obstacle_point(points_m)
+
+    def obstacle_distance(self, points_m: np.ndarray) -> np.ndarray:
+        return self._map.obstacle_distance(points_m)
 
 
 def _direction_of(state: VehicleState) -> np.ndarray:

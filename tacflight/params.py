@@ -828,17 +828,49 @@ class GuidanceParams:
     stay at 0), so paths keep room for the MPC's and the tracker's deviations. >= 0.
     Default 0.15."""
 
+    unseen_above_band_is_obstacle: bool = True
+    """Unseen space above the flight band counts as an obstacle: the unexplored voxels whose
+    centre lies more than ``flight_ceiling_above_home_m`` above the home point are O for the
+    planner's hard clearance and for the MPC's collision constraints (not for the shelter
+    cost). The vehicle never flies there, but a forward camera does not see straight up: a
+    ceiling beam just above the band, not yet seen, would otherwise be grazed by a vehicle
+    near the top of the band (measured: the daemon on test_room). With it the vehicle keeps
+    the clearance from space above the band until it has seen that space (from afar).
+    Default true."""
+
+    stop_short_of_unseen: bool = True
+    """Every MPC horizon that would reach unseen space along the path ends at rest at least
+    ``trajectory.collision_radius_m`` short of it (the path's arc length to its first
+    unexplored voxel), so the vehicle can always stop in space it has seen: a forward camera
+    turned away from the direction of flight, or an occluded corner, can no longer bring an
+    obstacle into view too late to stop (measured: the reckless preset on generated world 18
+    at 1.6 m/s). Default true."""
+    unseen_stall_s: float = 1.0
+    """A vehicle held short of unseen space (``stop_short_of_unseen``) that has stood still
+    this long [s] turns on the spot (the short way toward what it waits to see, at
+    ``scan_yaw_rate_rad_s``, until the way ahead is seen or after ``initial_scan_rad``, at
+    least a full turn) to look around, then goes on; held again at the same place
+    (the camera cannot see what it waits for: straight above or below) it creeps on at
+    ``creep_speed_m_s``. > 0. Default 1."""
+    creep_speed_m_s: float = 0.3
+    """Speed [m/s] at which the limit of ``stop_short_of_unseen`` moves into unseen space
+    when looking around did not open the way (the last resort, so the mission goes on). > 0.
+    Default 0.3."""
+
     def __post_init__(self) -> None:
         p = "guidance"
         for name in ("replan_rate_hz", "setpoint_rate_hz", "takeoff_climb_speed_m_s",
                      "takeoff_tolerance_m", "scan_yaw_rate_rad_s", "land_speed_m_s",
                      "land_detect_s", "home_tolerance_m", "goal_timeout_s",
                      "state_reset_distance_m", "flight_floor_below_home_m",
-                     "flight_ceiling_above_home_m"):
+                     "flight_ceiling_above_home_m", "unseen_stall_s", "creep_speed_m_s"):
             check_positive(f"{p}.{name}", getattr(self, name))
         check_nonnegative(f"{p}.initial_scan_rad", self.initial_scan_rad)
         check_nonnegative(f"{p}.planning_margin_m", self.planning_margin_m)
         _check_int(f"{p}.max_goal_retries", self.max_goal_retries, 1, MAX_ATTEMPTS)
+        for flag in ("unseen_above_band_is_obstacle", "stop_short_of_unseen"):
+            if not isinstance(getattr(self, flag), bool):
+                _fail(f"{p}.{flag}", f"must be true or false, got {getattr(self, flag)!r}")
 
 
 # --------------------------------------------------------------------------------------------

@@ -53,6 +53,13 @@ class _FixedGoals:
         return False
 
 
+def _see_free(g: Guidance, x_max: float) -> None:
+    """Mark every voxel whose centre lies west of ``x_max`` as seen free."""
+    ijk = np.argwhere(np.ones(g.map.shape, dtype=bool))
+    west = g.map.grid.center_of(ijk)[:, 0] < x_max
+    g.map.set_state(ijk[west], 1)
+
+
 def _fly_to_explore(g: Guidance) -> float:
     """Step a perfectly tracking vehicle through the take-off; returns the time."""
     t = 0.0
@@ -116,6 +123,7 @@ def test_return_and_land_after_coverage() -> None:
     # One goal away from home, then covered: the guidance flies there, back home and lands.
     goal = np.array([4.0, 2.6, 1.2])
     g = _guidance(goal_source=_FixedGoals([goal]))
+    _see_free(g, x_max=math.inf)  # a room it has seen: it flies there and back
     t = _fly_to_explore(g)
     pos = np.array([HOME[0], HOME[1], HOME[2]])
     vel = np.zeros(3)
@@ -195,3 +203,117 @@ def test_resume_from_hold_replans_from_the_measured_state() -> None:
     g.step(t + 5.0, _state(t + 5.0, elsewhere))
     assert g.counters.paths > paths
     np.testing.assert_allclose(g.path.points_enu_m[0], elsewhere, atol=0.3)
+
+
+def _band_top_weights(g: Guidance, ij: tuple[int, int]) -> tuple[float, float, int]:
+    """Planner weights at the top in-band voxel of column ``ij`` and at the in-band voxel a
+    whole clearance below the first layer above the band; and the index of that layer."""
+    zc = g.map.grid.centers()[2]
+    above = np.nonzero(zc > HOME[2] + g.params.flight_ceiling_above_home_m)[0][0]
+    clearance = g.config.planning.clearance_m + g.params.planning_margin_m
+    k_clear = above - math.ceil(clearance / g.map.grid.voxel_size_m - 1e-9)
+    graph = g.planner.graph
+    w = graph.weight_np[graph.vertex_of_ijk(np.array([[*ij, above - 1], [*ij, k_clear]]))]
+    return float(w[0]), float(w[1]), int(above)
+
+
+def test_unseen_space_above_the_band_keeps_the_vehicle_a_clearance_below_it() -> None:
+    # A forward camera does not see straight up (a ceiling beam just above the band): while
+    # the space above the flight band is unseen, the band's voxels within the planner's
+    # clearance of it are blocked and its voxels are obstacle points for the MPC. Seen free,
+    # they are neither.
+    g = _guidance(goal_source=_FixedGoals([np.array([4.0, 2.0, 1.2])]))
+    ij = (20, 12)
+    top, below, above = _band_top_weights(g, ij)
+    assert math.isinf(top) and math.isfinite(below)
+    lo, hi = g.map.grid.center_of(np.array([[*ij, above], [*ij, above]]))
+    box = (lo - 0.05, hi + 0.05)
+    assert len(g._obstacles.obstacle_points_in_box(*box)) == 1
+    assert len(g.map.obstacle_points_in_box(*box)) == 0  # not in the map's O
+
+    t = _fly_to_explore(g)
+    nx, ny, nz = g.map.shape
+    seen = np.argwhere(np.ones((nx, ny, nz - above), dtype=bool)) + np.array([0, 0, above])
+    g.map.set_state(seen, 1)  # everything above the band seen free
+    g.step(t + 1.0, _state(t + 1.0, HOME))
+    top, below, _ = _band_top_weights(g, ij)
+    assert math.isfinite(top) and math.isfinite(below)
+    assert len(g._obstacles.obstacle_points_in_box(*box)) == 0
+
+
+def test_unseen_space_above_the_band_can_be_turned_off() -> None:
+    import dataclasses
+
+    cfg = load_config("tactical-greedy")
+    cfg = dataclasses.replace(cfg, guidance=dataclasses.replace(
+        cfg.guidance, unseen_above_band_is_obstacle=False))
+    g = Guidance(cfg, BOUNDS, HOME)
+    top, below, _ = _band_top_weights(g, (20, 12))
+    assert math.isfinite(top) and math.isfinite(below)
+    with pytest.raises(ValueError, match="guidance.unseen_above_band_is_obstacle"):
+        dataclasses.replace(cfg.guidance, unseen_above_band_is_obstacle=1)
+
+
+def _fly(g: Guidance, t: float, until_s: float) -> tuple[float, list[tuple[float, ...]]]:
+    """Step a perfectly tracking vehicle from home to ``until_s``; (t, [(t, x, speed, yaw
+    rate)])."""
+    pos, vel = HOME.copy(), np.zeros(3)
+    trace = []
+    while t < until_s:
+        sp = g.step(t, _state(t, pos, vel))
+        pos = np.asarray(sp.position_enu_m, dtype=float).copy()
+        vel = np.asarray(sp.vel_enu_m_s, dtype=float).copy()
+        trace.append((t, float(pos[0]), float(np.linalg.norm(vel)), float(sp.yaw_rate_rad_s)))
+        t += 0.02
+    return t, trace
+
+
+@pytest.mark.parametrize("stop", [True, False])
+def test_the_vehicle_stops_short_of_unseen_space_looks_around_then_creeps(stop: bool) -> None:
+    # Seen free up to x = 3 m, unseen beyond (no camera here: nothing new is ever seen), a
+    # goal at x = 5.5 m: the vehicle stops the MPC's collision radius short of the unseen
+    # space, stands, turns on the spot, stops again and then creeps on at the creep speed.
+    # Without the rule it flies into the unseen space at speed.
+    import dataclasses
+
+    cfg = load_config("tactical-greedy")
+    cfg = dataclasses.replace(cfg, guidance=dataclasses.replace(
+        cfg.guidance, stop_short_of_unseen=stop))
+    g = Guidance(cfg, BOUNDS, HOME, goal_source=_FixedGoals([np.array([5.5, 1.5, 1.2])]))
+    edge = 3.0
+    _see_free(g, x_max=edge)
+    t = _fly_to_explore(g)
+    t, trace = _fly(g, t, t + 40.0)
+    _times, xs, speeds, yaw_rates = (np.array(v) for v in zip(*trace, strict=True))
+    radius = cfg.trajectory.collision_radius_m
+    beyond = xs > edge - radius + 0.5 * g.map.grid.voxel_size_m + 0.05
+    if not stop:
+        assert xs.max() > edge + 0.5 and speeds[xs > edge].max() > 0.6
+        assert g.counters.unseen_holds == 0
+        return
+    assert g.counters.unseen_holds > 0
+    assert g.counters.look_arounds == 1 and g.counters.creeps == 1
+    turning = np.nonzero(np.abs(yaw_rates) > 0.5 * cfg.guidance.scan_yaw_rate_rad_s)[0]
+    assert turning.size  # it looked around ...
+    # ... before it went past the stop (to within the sampling of the path, half a voxel)
+    assert not beyond[: turning[0] + 1].any()
+    assert beyond.any() and xs.max() > edge + 0.5  # then it crept on into unseen space
+    out = slice(0, int(np.argmax(xs)))  # (on the way back, through its own footprint, not)
+    assert speeds[out][xs[out] > edge].max() <= cfg.guidance.creep_speed_m_s + 0.1
+
+
+def test_the_space_the_vehicle_occupies_is_marked_free() -> None:
+    # A vehicle resumed in the air in unseen space is not boxed in by the space it occupies:
+    # its footprint (the voxels within its radius) becomes FREE, and nothing else does; O
+    # voxels stay O.
+    g = _guidance()
+    here = np.array([3.0, 2.0, 1.5])
+    ijk = g.map.grid.index_of(here.reshape(1, 3))
+    g.map.set_state(ijk + np.array([[1, 0, 0]]), OCCUPIED)
+    g.restore(g.map.state, Phase.EXPLORE)
+    g.step(50.0, _state(50.0, here))
+    centres = g.map.grid.center_of(np.argwhere(g.map.explored))
+    near = np.linalg.norm(centres - g.map.grid.center_of(ijk), axis=1)
+    assert near.max() <= g.config.planning.vehicle_radius_m + 1e-9
+    assert len(centres) == len(g._footprint)
+    assert g.map.state[tuple((ijk + np.array([1, 0, 0]))[0])] == OCCUPIED

@@ -227,6 +227,35 @@ def test_path_end_brings_the_vehicle_to_rest() -> None:
     np.testing.assert_allclose(sol.states[-1, ACC], 0.0, atol=0.05)
 
 
+def test_a_limit_ends_the_horizon_at_rest_there_and_holds_the_clock() -> None:
+    # A 10 m straight path limited at 3 m: the vehicle, flying at speed, plans to stop at the
+    # limit (as at a path's end) and never beyond it; the progress clock is held there and
+    # runs on from the limit (not from where it would have been) once the limit is lifted.
+    path = WaypointPath(np.array([[0.0, 0.0, 1.2], [10.0, 0.0, 1.2]]))
+    mpc = TacticalMpc(RECKLESS, VEHICLE)
+    follower = PathFollower(mpc, path, 0.0)
+    chi = chi_from_kinematics([0.0, 0.0, 1.2])
+    t, period = 0.0, RECKLESS.replan_period_s
+    far = 0.0
+    for _ in range(80):
+        sol = follower.plan(t, chi, PointObstacles([]), limit_m=3.0)
+        far = max(far, float(sol.states[:, 0].max()))
+        t = round(t + period, 9)
+        chi = sol.state_at(t)
+    assert follower.limited and follower.held_s > 0.0
+    np.testing.assert_allclose(sol.states[-1, POS], [3.0, 0.0, 1.2], atol=0.05)
+    np.testing.assert_allclose(sol.states[-1, VEL], 0.0, atol=0.05)
+    assert far <= 3.0 + 0.05  # no plan ever passes the limit
+    assert abs(chi[0] - 3.0) < 0.1 and np.linalg.norm(chi[VEL]) < 0.1
+    assert follower.progress_at(t - period) == pytest.approx(3.0, abs=1e-6)  # held there
+    sol = follower.plan(t, chi, PointObstacles([]))  # lifted: on from the limit
+    assert not follower.limited
+    assert 3.0 <= follower.progress_at(t + period) < 3.0 + 2 * period * mpc.nominal_speed_m_s
+    assert float(sol.states[-1, 0]) > 3.5
+    with pytest.raises(ValueError, match="limit_m"):
+        mpc.plan(t, chi, path, 3.0, PointObstacles([]), limit_m=math.nan)
+
+
 # --------------------------------------------------------------------------------------------
 # Failures
 # --------------------------------------------------------------------------------------------
@@ -255,6 +284,23 @@ def test_osqp_failure_raises_mpc_infeasible_with_its_status() -> None:
                                           PointObstacles([]))
     assert err.value.status == "OSQP_MAX_ITER_REACHED"
     assert "iteration limit" in err.value.reason
+
+
+def test_an_iterate_at_the_iteration_limit_is_used_only_if_it_checks_out() -> None:
+    # Tolerances OSQP cannot reach in 80 iterations: it stops at the limit with an iterate
+    # that, re-simulated, keeps every constraint, so the solve stands (and says so); the same
+    # at 1 iteration breaks them and raises, naming the limit and the broken constraint.
+    path = WaypointPath(np.array([[0.0, 0.0, 1.2], [5.0, 0.0, 1.2]]))
+    chi0 = chi_from_kinematics([0, 0, 1.2])
+    params = dataclasses.replace(TACTICAL, osqp_eps_abs=1e-12, osqp_eps_rel=1e-12,
+                                 osqp_max_iter=80)
+    sol = TacticalMpc(params, VEHICLE).plan(0.0, chi0, path, 0.0, PointObstacles([]))
+    assert sol.info.status == "OSQP_MAX_ITER_REACHED" and sol.info.iterations == 80
+    reference = TacticalMpc(TACTICAL, VEHICLE).plan(0.0, chi0, path, 0.0, PointObstacles([]))
+    np.testing.assert_allclose(sol.states[:, POS], reference.states[:, POS], atol=0.01)
+    params = dataclasses.replace(TACTICAL, osqp_max_iter=1)
+    with pytest.raises(MpcInfeasible, match="iteration limit, and its last iterate breaks"):
+        TacticalMpc(params, VEHICLE).plan(0.0, chi0, path, 0.0, PointObstacles([]))
 
 
 def test_path_through_an_obstacle_raises_mpc_infeasible() -> None:
