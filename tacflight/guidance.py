@@ -203,6 +203,7 @@ class Guidance:
         self._footprint = self._footprint_offsets()
         self._clear_footprint_at_next_step = False
         self._hold_pos: np.ndarray | None = None
+        self._brake: tuple[float, np.ndarray, np.ndarray, float, float] | None = None
         self._hold_yaw = 0.0
         self._takeoff: dict[str, float] = {}
         self._land: dict[str, float] = {}
@@ -807,10 +808,24 @@ class Guidance:
         self._pred = sol.state_at(t + self._period)
 
     def _hold(self, t: float, state: VehicleState) -> None:
-        """Hold the current position (the fallback of ``MpcInfeasible``)."""
+        """Stop and hold (the fallback of ``MpcInfeasible``): a vehicle still moving brakes at
+        ``trajectory.max_accel_m_s2`` along its velocity, with the braking profile's position,
+        velocity and acceleration as feed-forward, and holds where that stops it; a position
+        step at the current position instead let the tracker overshoot by 0.2 m at 0.8 m/s
+        (into a box, on generated world 14)."""
         if self._hold_pos is None:
-            self._hold_pos = np.asarray(state.position_enu_m, dtype=float).copy()
+            p0 = np.asarray(state.position_enu_m, dtype=float).copy()
+            v0 = np.asarray(state.vel_enu_m_s, dtype=float).copy()
+            speed = float(np.linalg.norm(v0))
+            a_brake = self.config.trajectory.max_accel_m_s2
             self._hold_yaw = state.euler_rad()[2]
+            if speed > 0.05:
+                t_stop = speed / a_brake
+                self._brake = (t, p0, v0, a_brake, t_stop)
+                self._hold_pos = p0 + 0.5 * v0 * t_stop
+            else:
+                self._brake = None
+                self._hold_pos = p0
         if self.phase not in (Phase.TAKEOFF, Phase.LAND, Phase.DONE):
             self.phase = Phase.HOLD
         self._setpoints = []
@@ -824,6 +839,17 @@ class Guidance:
         if self._hold_pos is None:
             self._hold_pos = np.asarray(state.position_enu_m, dtype=float).copy()
             self._hold_yaw = state.euler_rad()[2]
+            self._brake = None
+        brake = self._brake
+        if brake is not None:
+            t0, p0, v0, a_brake, t_stop = brake
+            tau = t - t0
+            if 0.0 <= tau < t_stop:
+                back = -v0 / float(np.linalg.norm(v0))
+                return _kinematic_setpoint(
+                    t, p0 + v0 * tau + 0.5 * a_brake * tau * tau * back,
+                    v0 + a_brake * tau * back, self._hold_yaw, 0.0, self.config,
+                    acceleration=a_brake * back)
         return _kinematic_setpoint(t, self._hold_pos, np.zeros(3), self._hold_yaw, 0.0,
                                    self.config)
 
@@ -885,15 +911,18 @@ def _chi_of_state(state: VehicleState) -> np.ndarray:
 
 
 def _kinematic_setpoint(t: float, position: np.ndarray, velocity: np.ndarray, yaw: float,
-                        yaw_rate: float, config: Config) -> Setpoint:
-    """A level, hover-thrust :class:`Setpoint` at a position with velocity feed-forward."""
+                        yaw_rate: float, config: Config,
+                        acceleration: np.ndarray | None = None) -> Setpoint:
+    """A :class:`Setpoint` at a position with velocity (and acceleration) feed-forward; its
+    attitude and thrust fields are those of a level hover (informative only)."""
     veh = config.vehicle
     hover = veh.mass_kg * GRAVITY_M_S2
     return Setpoint(
         time_s=t,
         position_enu_m=np.asarray(position, dtype=float).copy(),
         vel_enu_m_s=np.asarray(velocity, dtype=float).copy(),
-        acc_enu_m_s2=np.zeros(3),
+        acc_enu_m_s2=np.zeros(3) if acceleration is None else
+        np.asarray(acceleration, dtype=float).copy(),
         yaw_rad=float(yaw),
         yaw_rate_rad_s=float(yaw_rate),
         thrust_n=hover,

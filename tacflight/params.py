@@ -809,10 +809,12 @@ class GuidanceParams:
     max_goal_retries: int = 8
     """New goals tried in one replanning tick after ``GoalUnreachable`` before waiting for
     the next tick. Integer in [1, 1000]. Default 8."""
-    state_reset_distance_m: float = 0.5
+    state_reset_distance_m: float = 0.15
     """The MPC starts each solve from its own previous solution (a smooth reference) unless
     that is farther than this [m] from the measured position; then from the measured state.
-    > 0. Default 0.5."""
+    > 0. Default 0.15: with 0.5 the MPC went on planning from where it wanted the vehicle to
+    be while the tracker ran 0.2-0.3 m wide of it in fast turns (generated worlds 10 and 14:
+    contacts at 1.2 and 1.8 m/s)."""
 
     flight_floor_below_home_m: float = 0.7
     """The planner keeps to a band of heights: voxels whose centre lies more than this [m]

@@ -83,7 +83,10 @@ def test_takeoff_climbs_scans_then_explores() -> None:
     assert "explore" in g.events
 
 
-def test_mpc_infeasible_holds_at_current_position(monkeypatch: pytest.MonkeyPatch) -> None:
+def test_mpc_infeasible_brakes_to_a_stop_and_holds(monkeypatch: pytest.MonkeyPatch) -> None:
+    # MpcInfeasible while moving at 1.2 m/s along x: the setpoints brake along -x at the MPC's
+    # acceleration limit (position, velocity and acceleration feed-forward) and then hold at
+    # rest where that stops the vehicle, v^2 / (2a) ahead; standing still, it holds in place.
     g = _guidance(goal_source=_FixedGoals([np.array([4.0, 2.0, 1.2])]))
     t = _fly_to_explore(g)
 
@@ -91,10 +94,23 @@ def test_mpc_infeasible_holds_at_current_position(monkeypatch: pytest.MonkeyPatc
         raise MpcInfeasible("test")
 
     monkeypatch.setattr(g.mpc, "plan", fail)
-    here = np.array([1.6, 1.4, 1.25])
-    sp = g.step(t + 0.2, _state(t + 0.2, here, vel=[0.3, 0.0, 0.0]))
+    here, v = np.array([1.6, 1.4, 1.25]), 1.2
+    a = g.config.trajectory.max_accel_m_s2
+    sp = g.step(t + 0.2, _state(t + 0.2, here, vel=[v, 0.0, 0.0]))
     assert g.counters.mpc_infeasible >= 1
     assert g.phase is Phase.HOLD
+    assert here[0] <= sp.position_enu_m[0] <= here[0] + v * v / (2 * a) + 1e-9
+    assert 0.0 <= sp.vel_enu_m_s[0] < v
+    np.testing.assert_allclose(sp.acc_enu_m_s2, [-a, 0.0, 0.0])
+    later = g.step(t + 1.0, _state(t + 1.0, here, vel=[0.0, 0.0, 0.0]))
+    np.testing.assert_allclose(later.position_enu_m, here + np.array([v * v / (2 * a), 0.0, 0.0]))
+    np.testing.assert_allclose(later.vel_enu_m_s, 0.0)
+    np.testing.assert_allclose(later.acc_enu_m_s2, 0.0)
+
+    still = _guidance(goal_source=_FixedGoals([np.array([4.0, 2.0, 1.2])]))
+    t = _fly_to_explore(still)
+    monkeypatch.setattr(still.mpc, "plan", fail)
+    sp = still.step(t + 0.2, _state(t + 0.2, here))
     np.testing.assert_allclose(sp.position_enu_m, here)
     np.testing.assert_allclose(sp.vel_enu_m_s, 0.0)
 
