@@ -13,6 +13,14 @@ returns the figures. A mission passes when it ends ``covered`` with coverage of 
 Figures: ``missions``, ``passed``, ``failed``, ``min_coverage``, ``mean_coverage``,
 ``collisions`` (total), ``sim_time_s`` and ``wall_s`` (totals), ``runs`` (one row per mission)
 and ``failures`` (world seed, preset, reason, file).
+
+Bad input (``--bad-inputs N``, default 2000 of each kind, 0 skips): seeded mutations (flipped
+bytes, truncations, extensions, random bytes) of valid depth frames (the daemon's decoder), of
+valid MAVLink 2 datagrams (the daemon's parser and the SITL's decoder) and of a valid config
+file (the loader), each counted as ``rejected`` (a ``ValueError`` naming the problem, a BAD_DATA
+or a dropped packet), ``intact`` (what came out equals what went in: the mutation hit nothing
+the reader reads), ``altered`` (accepted but different; for MAVLink a packet whose CRC still
+matched) or ``crashed`` (any other exception: a bug). Figures: ``bad_inputs``, per kind.
 """
 
 from __future__ import annotations
@@ -25,6 +33,8 @@ import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
+
+import numpy as np
 
 log = logging.getLogger(__name__)
 
@@ -50,6 +60,132 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help=f"coverage a mission must reach ({MIN_COVERAGE})")
     parser.add_argument("--save-failures", metavar="DIR", default="soak-failures",
                         help="write the worlds of failed missions here (soak-failures)")
+    parser.add_argument("--bad-inputs", type=int, default=2000,
+                        help="mutated inputs fed to each reader (2000; 0 skips)")
+
+
+BAD_INPUT_KINDS = ("depth_frame", "mavlink_daemon", "mavlink_sitl", "config")
+"""The readers :func:`bad_input_sweep` feeds."""
+
+
+def _mutate(data: bytes, rng: Any) -> bytes:
+    """One random mutation of ``data``: flip 1-4 bytes, truncate, extend, or replace it."""
+    kind = int(rng.integers(4))
+    buf = bytearray(data)
+    if kind == 0 and buf:
+        for i in rng.integers(0, len(buf), size=int(rng.integers(1, 5))):
+            buf[int(i)] ^= int(rng.integers(1, 256))
+        return bytes(buf)
+    if kind == 1 and buf:
+        return bytes(buf[: int(rng.integers(0, len(buf)))])
+    if kind == 2:
+        return bytes(buf) + bytes(rng.integers(0, 256, size=int(rng.integers(1, 64)),
+                                               dtype=np.uint8))
+    return bytes(rng.integers(0, 256, size=int(rng.integers(0, 2 * len(buf) + 2)),
+                              dtype=np.uint8))
+
+
+def bad_input_sweep(n_each: int, seed: int = 0) -> dict[str, dict[str, int]]:
+    """Feed ``n_each`` mutated inputs to each reader of :data:`BAD_INPUT_KINDS` (module
+    docstring); returns {kind: {tried, rejected, intact, altered, crashed}}."""
+    import tempfile
+
+    from pymavlink.dialects.v20 import ardupilotmega as mavlink2
+
+    from tacflight import wire
+    from tacflight.params import load_config
+    from tacflight.service.mavlink.codec import BAD_DATA_ID, PacketParser
+
+    rng = np.random.default_rng(seed)
+    out = {k: {"tried": 0, "rejected": 0, "intact": 0, "altered": 0, "crashed": 0}
+           for k in BAD_INPUT_KINDS}
+
+    depth = rng.uniform(0.5, 6.0, size=(12, 16)).astype(np.float32)
+    frame = wire.DepthFrameMessage(depth, 123_456, 7, wire.CameraIntrinsics(
+        16, 12, 8.0, 8.0, 7.5, 5.5, 0.1, 8.0), np.array([0.1, 0.0, 0.0]),
+        np.array([1.0, 0.0, 0.0, 0.0]))
+    good = wire.encode_depth_frame(frame)
+    reference = wire.decode_depth_frame(good)
+
+    def same(a: Any, b: Any) -> bool:
+        return bool(np.array_equal(a.depth_m, b.depth_m, equal_nan=True)
+                    and a.stamp_us == b.stamp_us and a.sequence == b.sequence
+                    and a.intrinsics == b.intrinsics
+                    and np.array_equal(a.camera_to_body_translation_m,
+                                       b.camera_to_body_translation_m)
+                    and np.array_equal(a.camera_to_body_quat_wxyz, b.camera_to_body_quat_wxyz))
+
+    tally = out["depth_frame"]
+    for _ in range(n_each):
+        data = _mutate(good, rng)
+        tally["tried"] += 1
+        try:
+            got = wire.decode_depth_frame(data)
+        except ValueError:
+            tally["rejected"] += 1
+            continue
+        except Exception:  # counted: a crash is the figure
+            tally["crashed"] += 1
+            continue
+        tally["intact" if same(got, reference) else "altered"] += 1
+
+    mav = mavlink2.MAVLink(None, srcSystem=1, srcComponent=1)
+    packets = [bytes(m.pack(mav)) for m in (
+        mavlink2.MAVLink_heartbeat_message(2, 12, 157, 393216, 4, 3),
+        mavlink2.MAVLink_local_position_ned_message(1234, 1.0, -2.0, -1.5, 0.3, 0.1, 0.0),
+        mavlink2.MAVLink_attitude_quaternion_message(1234, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0,
+                                                     0.1, [0.0] * 4),
+        mavlink2.MAVLink_timesync_message(0, 987654321))]
+    originals = {p: mavlink2.MAVLink(None).parse_buffer(bytearray(p))[0] for p in packets}
+    for kind in ("mavlink_daemon", "mavlink_sitl"):
+        tally = out[kind]
+        for _ in range(n_each):
+            good_packet = packets[int(rng.integers(len(packets)))]
+            data = _mutate(good_packet, rng)
+            tally["tried"] += 1
+            try:
+                if kind == "mavlink_daemon":
+                    parser = PacketParser(datagram=True)
+                    msgs = parser.feed(data)
+                else:  # the SITL decodes with parse_buffer, as MavlinkLink.datagram_received
+                    decoder = mavlink2.MAVLink(None)
+                    decoder.robust_parsing = True
+                    msgs = decoder.parse_buffer(bytearray(data)) or []
+            except Exception:  # the SITL counts these as parse errors
+                tally["crashed" if kind == "mavlink_daemon" else "rejected"] += 1
+                continue
+            valid = [m for m in msgs if m.get_msgId() not in (BAD_DATA_ID,
+                                                               mavlink2.MAVLINK_MSG_ID_UNKNOWN)]
+            if not valid:
+                tally["rejected"] += 1
+            elif all(m.to_dict() == originals[good_packet].to_dict() for m in valid):
+                tally["intact"] += 1
+            else:
+                tally["altered"] += 1
+
+    preset = Path(__file__).resolve().parents[2] / "config" / "trajectory" / "reckless.toml"
+    text = preset.read_bytes()
+    tally = out["config"]
+    with tempfile.TemporaryDirectory() as tmp:
+        bad = Path(tmp) / "trajectory" / "bad.toml"
+        bad.parent.mkdir()
+        (Path(tmp) / "vehicle").mkdir()
+        (Path(tmp) / "vehicle" / "default.toml").write_bytes(
+            (preset.parents[1] / "vehicle" / "default.toml").read_bytes())
+        reference_cfg = load_config(preset)
+        for _ in range(max(1, n_each // 10)):  # a load reads files: a tenth as many
+            bad.write_bytes(_mutate(text, rng))
+            tally["tried"] += 1
+            try:
+                cfg = load_config(bad)
+            except ValueError:
+                tally["rejected"] += 1
+                continue
+            except Exception:  # counted: a crash is the figure
+                tally["crashed"] += 1
+                continue
+            tally["intact" if cfg == reference_cfg else "altered"] += 1
+    return out
 
 
 def failure_reason(figures: dict[str, Any], min_coverage: float = MIN_COVERAGE) -> str | None:
@@ -165,6 +301,12 @@ def soak_markdown(result: dict[str, Any]) -> str:
                  f"{result['min_coverage']:.3f}, mean {result['mean_coverage']:.3f}; "
                  f"{result['collisions']} collision(s); {result['sim_time_s']:.0f} s sim in "
                  f"{result['wall_s']:.0f} s wall.")
+    if "bad_inputs" in result:
+        lines += ["", "| bad input | tried | rejected | intact | altered | crashed |",
+                  "|---|---|---|---|---|---|"]
+        for kind, c in result["bad_inputs"].items():
+            lines.append(f"| {kind} | {c['tried']} | {c['rejected']} | {c['intact']} | "
+                         f"{c['altered']} | {c['crashed']} |")
     for f in result["failures"]:
         lines.append(f"- FAIL world seed {f['world_seed']} ({f['world']}), {f['preset']}: "
                      f"{f['reason']}" + (f"; replay: tacflight sim --world {f['file']} "
@@ -184,6 +326,10 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     result = run_soak(args.worlds, presets, args.seed, size=args.size,
                       max_sim_time_s=args.max_sim_time, min_coverage=args.min_coverage,
                       save_dir=args.save_failures or None, on_run=progress)
+    if args.bad_inputs > 0:
+        result["bad_inputs"] = bad_input_sweep(args.bad_inputs, args.seed)
+        crashed = sum(v["crashed"] for v in result["bad_inputs"].values())
+        result["failed"] += crashed
     print(soak_markdown(result))
     print()
     return result

@@ -223,3 +223,18 @@ def test_soak_records_a_cut_short_mission_as_a_replayable_failure(tmp_path: Path
     json.dumps(result)
     with pytest.raises(ValueError, match="n_worlds"):
         run_soak(0)
+
+
+def test_the_bad_input_sweep_counts_every_input_and_nothing_crashes() -> None:
+    from sitl.bench.soak import BAD_INPUT_KINDS, bad_input_sweep
+
+    out = bad_input_sweep(300, seed=3)
+    assert set(out) == set(BAD_INPUT_KINDS)
+    for kind, c in out.items():
+        assert c["tried"] == c["rejected"] + c["intact"] + c["altered"] + c["crashed"], kind
+        assert c["crashed"] == 0, kind
+        assert c["rejected"] > 0, kind
+    # The frame's CRCs and MAVLink's CRC let no mutation through as a different message.
+    assert out["depth_frame"]["altered"] == 0
+    assert out["mavlink_daemon"]["altered"] == 0 and out["mavlink_sitl"]["altered"] == 0
+    assert bad_input_sweep(300, seed=3) == out  # seeded
