@@ -510,9 +510,11 @@ class TrajectoryParams:
     barrier_weight_max: float = 100.0
     """Cap on g_barrier⁻¹ of (23) (addition: the barrier is normalized to 1 at hover, and where
     the previous solution breaches a limit it has no finite inverse). >= 1. Default 100."""
-    max_speed_m_s: float = 2.0
+    max_speed_m_s: float = 1.5
     """Addition: box bound on each velocity component [m/s] (the paper sets none). > 0.
-    Default 2.0."""
+    Default 1.5: at 2.0 the soak found the vehicle turning back at 2 m/s toward a wall 1 m
+    away when a new path reversed it; the tracker brakes at about 2.3 m/s², so 2 m/s needs
+    0.87 m to stop, 1.5 m/s 0.49 m (office reckless: a contact at 2.0, none at 1.5)."""
     max_accel_m_s2: float = 3.0
     """Addition: box bound on each acceleration component [m/s²]. > 0. Default 3.0."""
     max_jerk_m_s3: float = 15.0

@@ -287,15 +287,15 @@ def test_osqp_failure_raises_mpc_infeasible_with_its_status() -> None:
 
 
 def test_an_iterate_at_the_iteration_limit_is_used_only_if_it_checks_out() -> None:
-    # Tolerances OSQP cannot reach in 80 iterations: it stops at the limit with an iterate
+    # Tolerances OSQP cannot reach in 150 iterations: it stops at the limit with an iterate
     # that, re-simulated, keeps every constraint, so the solve stands (and says so); the same
     # at 1 iteration breaks them and raises, naming the limit and the broken constraint.
     path = WaypointPath(np.array([[0.0, 0.0, 1.2], [5.0, 0.0, 1.2]]))
     chi0 = chi_from_kinematics([0, 0, 1.2])
     params = dataclasses.replace(TACTICAL, osqp_eps_abs=1e-12, osqp_eps_rel=1e-12,
-                                 osqp_max_iter=80)
+                                 osqp_max_iter=150)
     sol = TacticalMpc(params, VEHICLE).plan(0.0, chi0, path, 0.0, PointObstacles([]))
-    assert sol.info.status == "OSQP_MAX_ITER_REACHED" and sol.info.iterations == 80
+    assert sol.info.status == "OSQP_MAX_ITER_REACHED" and sol.info.iterations == 150
     reference = TacticalMpc(TACTICAL, VEHICLE).plan(0.0, chi0, path, 0.0, PointObstacles([]))
     np.testing.assert_allclose(sol.states[:, POS], reference.states[:, POS], atol=0.01)
     params = dataclasses.replace(TACTICAL, osqp_max_iter=1)
