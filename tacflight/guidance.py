@@ -128,6 +128,8 @@ class GuidanceCounters:
     """MPC solves started from the measured state instead of the previous solution."""
     unseen_holds: int = 0
     """MPC solves whose horizon was cut short of unseen space (``stop_short_of_unseen``)."""
+    blind_holds: int = 0
+    """MPC solves cut short because the path ahead lay outside the camera's view."""
     look_arounds: int = 0
     """Turns on the spot after standing held short of unseen space."""
     creeps: int = 0
@@ -651,6 +653,28 @@ class Guidance:
         half = math.radians(self.config.camera.vfov_deg) / 2.0
         return abs(float(d[2])) <= math.tan(half) * float(np.hypot(d[0], d[1]))
 
+    def _blind_limit(self, t: float, state: VehicleState) -> float | None:
+        """Do not run ahead of the camera: while the path ahead (its direction over the next
+        metre) lies outside the camera's horizontal field of view, the MPC may plan no farther
+        than ``BLIND_STEP_M`` beyond the progress due now, so the vehicle waits for its yaw to
+        turn instead of flying fast where it does not look (office, tactical: a contact at
+        1.9 m/s with the camera 90 degrees off). None when the path ahead is in view."""
+        follower, path = self._follower, self.path
+        assert follower is not None and path is not None
+        s_now = follower.progress_at(t)
+        if s_now >= path.length_m - 1e-9:
+            return None
+        a = path.at(np.array([s_now]))[0]
+        b = path.at(np.array([min(s_now + 1.0, path.length_m)]))[0]
+        d = b - a
+        if float(np.hypot(d[0], d[1])) < 0.3:  # climbing or descending: no heading to face
+            return None
+        yaw = state.euler_rad()[2]
+        off = (math.atan2(d[1], d[0]) - yaw + math.pi) % (2.0 * math.pi) - math.pi
+        if abs(off) <= math.radians(self.config.camera.hfov_deg) / 2.0:
+            return None
+        return s_now + BLIND_STEP_M
+
     def _way_open(self, t_held: float) -> bool:
         """Whether the path ahead of the progress held at ``t_held`` is seen for at least a
         stopping distance plus the collision radius (the end of a look-around)."""
@@ -777,6 +801,11 @@ class Guidance:
                 self.counters.state_resets += 1
             chi0 = _chi_of_state(state)
         limit = self._unseen_limit(t) if self.params.stop_short_of_unseen else None
+        if self.params.stop_short_of_unseen:
+            blind = self._blind_limit(t, state)
+            if blind is not None:
+                self.counters.blind_holds += 1
+                limit = blind if limit is None else min(limit, blind)
         try:
             sol = self._follower.plan(t, chi0, self._obstacles, limit)
         except MpcInfeasible:
@@ -863,6 +892,10 @@ class Guidance:
 # --------------------------------------------------------------------------------------------
 # Helpers
 # --------------------------------------------------------------------------------------------
+
+
+BLIND_STEP_M = 0.25
+"""How far [m] the MPC may plan along a path whose direction lies outside the camera's view."""
 
 
 class _SeenObstacles:
