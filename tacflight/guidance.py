@@ -476,10 +476,7 @@ class Guidance:
             changed = np.unique(np.concatenate(self._pending_o))
             self._pending_o.clear()
             self.planner.update_map(self._banded(self.map.distance_grid()), changed)
-        if self._snapshot.version != self.map.version:
-            self.map.distance_grid()  # computed once, carried into the copy
-            self._snapshot = copy.deepcopy(self.map)
-            self._obstacles = _SeenObstacles(self._snapshot, self._unseen_layers)
+        self._refresh_snapshot()
         pos = np.asarray(state.position_enu_m, dtype=float)
         mission = self._resume
         if mission is Phase.RETURN:
@@ -516,6 +513,13 @@ class Guidance:
             if outcome != "unreachable":
                 return
             need_goal = True
+
+    def _refresh_snapshot(self) -> None:
+        """Bring the MPC's map copy (and its obstacle view) up to the map, if it changed."""
+        if self._snapshot.version != self.map.version:
+            self.map.distance_grid()  # computed once, carried into the copy
+            self._snapshot = copy.deepcopy(self.map)
+            self._obstacles = _SeenObstacles(self._snapshot, self._unseen_layers)
 
     def _replan_return(self, t: float, state: VehicleState, pos: np.ndarray) -> None:
         gp = self.params
@@ -621,11 +625,8 @@ class Guidance:
         turned = gp.scan_yaw_rate_rad_s * (t - look["t0"])
         if t >= look.get("next_check", -math.inf):  # the way ahead opened: stop turning
             look["next_check"] = t + self._period
-            if self._follower is not None and self.path is not None and \
-                    self._snapshot.version != self.map.version:
-                self.map.distance_grid()
-                self._snapshot = copy.deepcopy(self.map)
-                self._obstacles = _SeenObstacles(self._snapshot, self._unseen_layers)
+            if self._follower is not None and self.path is not None:
+                self._refresh_snapshot()
             opened = self._follower is None or self._way_open(look["t0"])
         else:
             opened = False

@@ -31,6 +31,7 @@ import logging
 import sys
 import time
 from collections.abc import Callable, Sequence
+from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -85,6 +86,22 @@ def _mutate(data: bytes, rng: Any) -> bytes:
                               dtype=np.uint8))
 
 
+def _count(tally: dict[str, int], read: Callable[[], Any],
+           equal: Callable[[Any], bool]) -> None:
+    """Count one ``read()`` of a mutated input in ``tally``: ``rejected`` (ValueError),
+    ``crashed`` (any other exception), else ``intact`` or ``altered`` by ``equal``."""
+    tally["tried"] += 1
+    try:
+        got = read()
+    except ValueError:
+        tally["rejected"] += 1
+        return
+    except Exception:  # counted: a crash is the figure
+        tally["crashed"] += 1
+        return
+    tally["intact" if equal(got) else "altered"] += 1
+
+
 def bad_input_sweep(n_each: int, seed: int = 0) -> dict[str, dict[str, int]]:
     """Feed ``n_each`` mutated inputs to each reader of :data:`BAD_INPUT_KINDS` (module
     docstring); returns {kind: {tried, rejected, intact, altered, crashed}}."""
@@ -115,19 +132,9 @@ def bad_input_sweep(n_each: int, seed: int = 0) -> dict[str, dict[str, int]]:
                                        b.camera_to_body_translation_m)
                     and np.array_equal(a.camera_to_body_quat_wxyz, b.camera_to_body_quat_wxyz))
 
-    tally = out["depth_frame"]
     for _ in range(n_each):
-        data = _mutate(good, rng)
-        tally["tried"] += 1
-        try:
-            got = wire.decode_depth_frame(data)
-        except ValueError:
-            tally["rejected"] += 1
-            continue
-        except Exception:  # counted: a crash is the figure
-            tally["crashed"] += 1
-            continue
-        tally["intact" if same(got, reference) else "altered"] += 1
+        _count(out["depth_frame"], partial(wire.decode_depth_frame, _mutate(good, rng)),
+               partial(same, reference))
 
     mav = mavlink2.MAVLink(None, srcSystem=1, srcComponent=1)
     packets = [bytes(m.pack(mav)) for m in (
@@ -165,7 +172,6 @@ def bad_input_sweep(n_each: int, seed: int = 0) -> dict[str, dict[str, int]]:
 
     preset = Path(__file__).resolve().parents[2] / "config" / "trajectory" / "reckless.toml"
     text = preset.read_bytes()
-    tally = out["config"]
     with tempfile.TemporaryDirectory() as tmp:
         bad = Path(tmp) / "trajectory" / "bad.toml"
         bad.parent.mkdir()
@@ -175,16 +181,7 @@ def bad_input_sweep(n_each: int, seed: int = 0) -> dict[str, dict[str, int]]:
         reference_cfg = load_config(preset)
         for _ in range(max(1, n_each // 10)):  # a load reads files: a tenth as many
             bad.write_bytes(_mutate(text, rng))
-            tally["tried"] += 1
-            try:
-                cfg = load_config(bad)
-            except ValueError:
-                tally["rejected"] += 1
-                continue
-            except Exception:  # counted: a crash is the figure
-                tally["crashed"] += 1
-                continue
-            tally["intact" if cfg == reference_cfg else "altered"] += 1
+            _count(out["config"], partial(load_config, bad), reference_cfg.__eq__)
     return out
 
 
