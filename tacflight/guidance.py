@@ -134,6 +134,8 @@ class GuidanceCounters:
     """Turns on the spot after standing held short of unseen space."""
     creeps: int = 0
     """Paths crept along into unseen space (held again after a look-around)."""
+    mpc_ticks_skipped: int = 0
+    """MPC ticks not solved because a later one was already due (the caller fell behind)."""
 
     def as_dict(self) -> dict[str, int]:
         """The counters as a plain dict."""
@@ -194,7 +196,8 @@ class Guidance:
         self._near_path: np.ndarray | None = None
         self._goal_t0 = 0.0
         self._goal_voxel: np.ndarray | None = None
-        self._pred: np.ndarray | None = None
+        self._pred: np.ndarray | None = None  # the last solution's state at the next tick
+        self._pred_t = -math.inf  # ... whose time this is
         self._setpoints: list[Setpoint] = []
         self._infeasible_run = 0
         self._stalled_since: float | None = None
@@ -205,11 +208,13 @@ class Guidance:
         self._footprint = self._footprint_offsets()
         self._clear_footprint_at_next_step = False
         self._hold_pos: np.ndarray | None = None
-        self._brake: tuple[float, np.ndarray, np.ndarray, float, float] | None = None
+        self._brake: Braking | None = None
         self._hold_yaw = 0.0
         self._takeoff: dict[str, float] = {}
         self._land: dict[str, float] = {}
         self._pending_phase: Phase | None = None
+        self._planned_cache: tuple[Any, float, list[Setpoint]] | None = None
+        self._last_step_t: float | None = None
 
     # ----------------------------------------------------------------------------------------
     # Inputs
@@ -291,10 +296,30 @@ class Guidance:
         self._pending_phase = self._resume
 
     def planned_setpoints(self) -> list[Setpoint]:
-        """The setpoints of the current MPC solution from the last :meth:`step` on (time
-        ordered; empty while holding or taking off): what a caller streams, by time, while
-        the next step is being computed."""
-        return list(self._setpoints)
+        """What a caller streams, by time, while the next :meth:`step` is being computed (time
+        ordered): the current MPC solution over its whole horizon from its last MPC tick on, or
+        while braking to a hold the braking profile to the stop; empty otherwise (taking off,
+        landing, turning on the spot: the step's own setpoint is the plan).
+
+        The whole horizon, not one MPC period: a solve that comes late (a slow replan, a
+        loaded CPU) then leaves the vehicle flying the last solution, which keeps to the
+        collision corridors and stops short of unseen space, instead of braking for a hold
+        and starting again from a standstill (the daemon's ``service.planner_timeout_s``
+        bounds how long)."""
+        if self._setpoints:
+            sol = self.solution
+            cached = self._planned_cache
+            if cached is None or cached[0] is not sol or cached[1] != self._setpoints[0].time_s:
+                assert sol is not None
+                start = self._setpoints[0].time_s
+                cached = (sol, start, sol.setpoints(self.params.setpoint_rate_hz, t_from_s=start))
+                self._planned_cache = cached
+            return list(cached[2])
+        brake = self._brake
+        if brake is not None and self._last_step_t is not None and \
+                brake.braking_at(self._last_step_t):
+            return brake.setpoints(self._last_step_t, self.params.setpoint_rate_hz, self.config)
+        return []
 
     # ----------------------------------------------------------------------------------------
     # The loop
@@ -307,6 +332,7 @@ class Guidance:
         docstring).
         """
         t = float(t_s)
+        self._last_step_t = t
         pos = np.asarray(state.position_enu_m, dtype=float)
         if self._pending_phase is not None:
             phase, self._pending_phase = self._pending_phase, None
@@ -332,9 +358,15 @@ class Guidance:
             self._replan(t, state)
             if self.phase in (Phase.LAND, Phase.DONE):
                 return self.step(t, state)
+        # One MPC tick, the latest due: a caller that fell behind (a slow replan in the
+        # daemon) gets one solve for now, not a burst of solves for times already past.
+        t_mpc = None
         while self._mpc_t0 + self._mpc_n * self._period <= t + 1e-9:
+            if t_mpc is not None:
+                self.counters.mpc_ticks_skipped += 1
             t_mpc = self._mpc_t0 + self._mpc_n * self._period
             self._mpc_n += 1
+        if t_mpc is not None:
             self._mpc_tick(t_mpc, state)
         return self._sample(t, state)
 
@@ -796,6 +828,10 @@ class Guidance:
             return
         pos = np.asarray(state.position_enu_m, dtype=float)
         chi0 = self._pred
+        if chi0 is not None and abs(self._pred_t - t) > 1e-9:
+            # Ticks were skipped: start from the last solution at this tick's time.
+            sol = self.solution
+            chi0 = sol.state_at(t) if sol is not None and t <= sol.end_s else None
         if chi0 is None or float(np.linalg.norm(chi0[0:3] - pos)) > \
                 self.params.state_reset_distance_m:
             if chi0 is not None:
@@ -836,26 +872,19 @@ class Guidance:
         self._setpoints = sol.setpoints(self.params.setpoint_rate_hz, t_from_s=t,
                                         duration_s=self._period + 1e-9)
         self._pred = sol.state_at(t + self._period)
+        self._pred_t = t + self._period
 
     def _hold(self, t: float, state: VehicleState) -> None:
         """Stop and hold (the fallback of ``MpcInfeasible``): a vehicle still moving brakes at
-        ``trajectory.max_accel_m_s2`` along its velocity, with the braking profile's position,
-        velocity and acceleration as feed-forward, and holds where that stops it; a position
-        step at the current position instead let the tracker overshoot by 0.2 m at 0.8 m/s
-        (into a box, on generated world 14)."""
+        ``trajectory.max_accel_m_s2`` along its velocity (:class:`Braking`) and holds where
+        that stops it."""
         if self._hold_pos is None:
-            p0 = np.asarray(state.position_enu_m, dtype=float).copy()
-            v0 = np.asarray(state.vel_enu_m_s, dtype=float).copy()
-            speed = float(np.linalg.norm(v0))
-            a_brake = self.config.trajectory.max_accel_m_s2
             self._hold_yaw = state.euler_rad()[2]
-            if speed > 0.05:
-                t_stop = speed / a_brake
-                self._brake = (t, p0, v0, a_brake, t_stop)
-                self._hold_pos = p0 + 0.5 * v0 * t_stop
-            else:
-                self._brake = None
-                self._hold_pos = p0
+            brake = Braking(t, np.asarray(state.position_enu_m, dtype=float).copy(),
+                            np.asarray(state.vel_enu_m_s, dtype=float).copy(),
+                            self.config.trajectory.max_accel_m_s2, self._hold_yaw)
+            self._brake = brake if brake.stop_time_s > 0.0 else None
+            self._hold_pos = brake.stop_position_enu_m
         if self.phase not in (Phase.TAKEOFF, Phase.LAND, Phase.DONE):
             self.phase = Phase.HOLD
         self._setpoints = []
@@ -871,15 +900,8 @@ class Guidance:
             self._hold_yaw = state.euler_rad()[2]
             self._brake = None
         brake = self._brake
-        if brake is not None:
-            t0, p0, v0, a_brake, t_stop = brake
-            tau = t - t0
-            if 0.0 <= tau < t_stop:
-                back = -v0 / float(np.linalg.norm(v0))
-                return _kinematic_setpoint(
-                    t, p0 + v0 * tau + 0.5 * a_brake * tau * tau * back,
-                    v0 + a_brake * tau * back, self._hold_yaw, 0.0, self.config,
-                    acceleration=a_brake * back)
+        if brake is not None and brake.braking_at(t):
+            return brake.at(t, self.config)
         return _kinematic_setpoint(t, self._hold_pos, np.zeros(3), self._hold_yaw, 0.0,
                                    self.config)
 
@@ -893,6 +915,66 @@ class Guidance:
 # --------------------------------------------------------------------------------------------
 # Helpers
 # --------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Braking:
+    """A stop along the velocity at a constant deceleration, then a hold where it stops: the
+    setpoints of every hold (the guidance's on ``MpcInfeasible``, the daemon's failsafes and
+    the end of a plan that ran out). A position step at the current position instead lets a
+    tracker overshoot by 0.2 m at 0.8 m/s (into a box, on generated world 14).
+
+    ``t0_s`` [s]: when braking starts, on the caller's clock; ``position_enu_m``,
+    ``vel_enu_m_s`` (3,): the state then; ``decel_m_s2`` > 0; ``yaw_rad``: held throughout.
+    Slower than ``MIN_SPEED_M_S`` it holds at once.
+    """
+
+    t0_s: float
+    position_enu_m: np.ndarray
+    vel_enu_m_s: np.ndarray
+    decel_m_s2: float
+    yaw_rad: float
+
+    MIN_SPEED_M_S = 0.05
+
+    @property
+    def stop_time_s(self) -> float:
+        """How long braking takes [s] (0 when slow enough to hold at once)."""
+        speed = float(np.linalg.norm(self.vel_enu_m_s))
+        return speed / self.decel_m_s2 if speed > self.MIN_SPEED_M_S else 0.0
+
+    @property
+    def stop_position_enu_m(self) -> np.ndarray:
+        """Where it stops and holds (3,) [m]."""
+        return (np.asarray(self.position_enu_m, dtype=float)
+                + 0.5 * np.asarray(self.vel_enu_m_s, dtype=float) * self.stop_time_s)
+
+    def braking_at(self, t_s: float) -> bool:
+        """Whether it is still braking at ``t_s``."""
+        return 0.0 <= t_s - self.t0_s < self.stop_time_s
+
+    def at(self, t_s: float, config: Config) -> Setpoint:
+        """The setpoint at ``t_s``: position, velocity and deceleration of the braking
+        profile as feed-forward, then the stop point at rest."""
+        tau = t_s - self.t0_s
+        if self.braking_at(t_s):
+            v0 = np.asarray(self.vel_enu_m_s, dtype=float)
+            back = -v0 / float(np.linalg.norm(v0))
+            a = self.decel_m_s2
+            return _kinematic_setpoint(
+                t_s, np.asarray(self.position_enu_m, dtype=float) + v0 * tau
+                + 0.5 * a * tau * tau * back, v0 + a * tau * back, self.yaw_rad, 0.0, config,
+                acceleration=a * back)
+        return _kinematic_setpoint(t_s, self.stop_position_enu_m, np.zeros(3), self.yaw_rad,
+                                   0.0, config)
+
+    def setpoints(self, t_from_s: float, rate_hz: float, config: Config) -> list[Setpoint]:
+        """The profile sampled at ``rate_hz`` from ``t_from_s`` to the stop, then the stop."""
+        end = self.t0_s + self.stop_time_s
+        n = max(0, math.ceil((end - t_from_s) * rate_hz - 1e-9))
+        out = [self.at(t_from_s + k / rate_hz, config) for k in range(n)]
+        out.append(self.at(max(end, t_from_s + n / rate_hz), config))
+        return out
 
 
 BLIND_STEP_M = 0.25

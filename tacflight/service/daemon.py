@@ -54,7 +54,7 @@ from typing import Any
 
 import numpy as np
 
-from tacflight.guidance import Guidance, Phase
+from tacflight.guidance import Braking, Guidance, Phase
 from tacflight.mapping import OCCUPIED
 from tacflight.messages import Pose, Setpoint, VehicleState, quat_multiply, quat_to_matrix
 from tacflight.service.checkpoint import (
@@ -162,7 +162,7 @@ class FlightDaemon:
         self._own_session = zenoh_session is None
         self._worker = SerialWorker("guidance")
         self._plan: _Plan | None = None
-        self._hold: tuple[np.ndarray, float] | None = None
+        self._hold: Braking | None = None
         self._release_after: float | None = None
         self._plan_epoch = -math.inf
         self._stop = asyncio.Event()
@@ -536,13 +536,27 @@ class FlightDaemon:
         return self.now_s() - last
 
     def _hold_here(self, state: VehicleState | None = None) -> None:
-        """Hold the current (or last known) position."""
+        """Brake from the current (or last known) state and hold where that stops the vehicle
+        (:class:`~tacflight.guidance.Braking` at ``trajectory.max_accel_m_s2``)."""
         state = state if state is not None else self._link.state()
+        decel = self.config.core.trajectory.max_accel_m_s2
         if state is not None:
-            self._hold = (np.asarray(state.position_enu_m, float).copy(), state.euler_rad()[2])
+            self._hold = Braking(state.time_s, np.asarray(state.position_enu_m, float).copy(),
+                                 np.asarray(state.vel_enu_m_s, float).copy(), decel,
+                                 state.euler_rad()[2])
         elif self._hold is None and self._plan is not None and self._plan.setpoints:
             last = self._plan.setpoints[-1]
-            self._hold = (np.asarray(last.position_enu_m, float).copy(), float(last.yaw_rad))
+            self._hold = Braking(last.time_s, np.asarray(last.position_enu_m, float).copy(),
+                                 np.zeros(3), decel, float(last.yaw_rad))
+
+    def hold_position(self) -> np.ndarray | None:
+        """Where the current hold stops the vehicle (3,) [m, ENU], ``None`` when not holding."""
+        return None if self._hold is None else self._hold.stop_position_enu_m.copy()
+
+    def _braking_output(self, brake: Braking, t: float) -> tuple[str, Any]:
+        if brake.braking_at(t):
+            return "setpoint", brake.at(t, self.config.core)
+        return "hold", (brake.stop_position_enu_m, brake.yaw_rad)
 
     def _failsafe_reasons(self) -> list[str]:
         link = self._link
@@ -724,7 +738,7 @@ class FlightDaemon:
         """What to send at vehicle time ``t``: ``("hold", (position, yaw))``, ``("setpoint",
         Setpoint)`` or ``None`` (nothing: not flying)."""
         if self._hold is not None:
-            return "hold", self._hold
+            return self._braking_output(self._hold, t)
         if self.phase not in (MissionPhase.TAKEOFF, MissionPhase.EXPLORE, MissionPhase.RETURN):
             return None
         plan = self._plan
@@ -732,8 +746,11 @@ class FlightDaemon:
             return None
         sps = plan.setpoints
         if t > sps[-1].time_s + 1.0 / self.sp.guidance_rate_hz:
-            last = sps[-1]
-            return "hold", (np.asarray(last.position_enu_m, float), float(last.yaw_rad))
+            last = sps[-1]  # the plan ran out: brake from where it ended
+            return self._braking_output(Braking(
+                last.time_s, np.asarray(last.position_enu_m, float),
+                np.asarray(last.vel_enu_m_s, float),
+                self.config.core.trajectory.max_accel_m_s2, float(last.yaw_rad)), t)
         k = 0
         for i, sp in enumerate(sps):
             if sp.time_s <= t + 1e-9:

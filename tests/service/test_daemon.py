@@ -109,7 +109,7 @@ def test_each_lost_input_holds_then_resumes_and_a_long_loss_lands(tmp_path):
         inject()
         await wait_for(lambda: d.phase is MissionPhase.HOLD and reason in d.failsafe_reason,
                        10, f"hold on {reason}")
-        held_at = d._hold[0].copy()
+        held_at = d.hold_position()
         await asyncio.sleep(seconds)
         restore()
         s = d.link.state()

@@ -94,7 +94,7 @@ def test_depth_frames_stopping_for_5_s_hold_then_resume(tmp_path):
                 await wait_for(lambda: d.phase is MissionPhase.HOLD, 5, "hold on stale depth")
                 held = time.monotonic() - t0
                 assert "stale depth" in d.failsafe_reason
-                hold_at = d._hold[0].copy()
+                hold_at = d.hold_position()
                 await wait_for(lambda: d.phase is MissionPhase.EXPLORE, 15, "resume")
                 resumed = time.monotonic() - t0
                 s = d.link.state()
