@@ -973,7 +973,7 @@ class Braking:
         end = self.t0_s + self.stop_time_s
         n = max(0, math.ceil((end - t_from_s) * rate_hz - 1e-9))
         out = [self.at(t_from_s + k / rate_hz, config) for k in range(n)]
-        out.append(self.at(max(end, t_from_s + n / rate_hz), config))
+        out.append(self.at(max(end, t_from_s), config))
         return out
 
 

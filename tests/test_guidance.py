@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from tacflight.guidance import Guidance, Phase, load_map, save_map
+from tacflight.guidance import Braking, Guidance, Phase, load_map, save_map
 from tacflight.mapping import OCCUPIED
 from tacflight.messages import VehicleState, quat_from_euler
 from tacflight.params import load_config
@@ -113,6 +113,75 @@ def test_mpc_infeasible_brakes_to_a_stop_and_holds(monkeypatch: pytest.MonkeyPat
     sp = still.step(t + 0.2, _state(t + 0.2, here))
     np.testing.assert_allclose(sp.position_enu_m, here)
     np.testing.assert_allclose(sp.vel_enu_m_s, 0.0)
+
+
+def test_braking_profile_stops_where_v2_over_2a_puts_it() -> None:
+    cfg = load_config("tactical-greedy")
+    p0, v0, a = np.array([1.0, 2.0, 1.2]), np.array([0.6, -0.8, 0.0]), 2.0  # 1 m/s
+    b = Braking(10.0, p0, v0, a, 0.3)
+    assert b.stop_time_s == pytest.approx(0.5)
+    np.testing.assert_allclose(b.stop_position_enu_m, p0 + v0 * 0.25)  # v t_stop / 2
+    mid = b.at(10.25, cfg)
+    np.testing.assert_allclose(mid.vel_enu_m_s, 0.5 * v0)
+    np.testing.assert_allclose(mid.acc_enu_m_s2, -a * v0)  # |v0| = 1: along -v0
+    sps = b.setpoints(10.0, 50.0, cfg)
+    times = [s.time_s for s in sps]
+    assert times[0] == 10.0 and times == sorted(times) and len(sps) == 26
+    np.testing.assert_allclose(sps[-1].position_enu_m, b.stop_position_enu_m)
+    np.testing.assert_allclose(sps[-1].vel_enu_m_s, 0.0)
+    speeds = [float(np.linalg.norm(s.vel_enu_m_s)) for s in sps]
+    assert all(np.diff(speeds) <= 1e-12)
+    assert all(s.yaw_rad == 0.3 for s in sps)
+    slow = Braking(0.0, p0, np.array([0.01, 0.0, 0.0]), a, 0.0)
+    assert slow.stop_time_s == 0.0 and not slow.braking_at(0.0)
+    np.testing.assert_allclose(slow.at(0.0, cfg).position_enu_m, p0)
+
+
+def test_planned_setpoints_span_the_whole_horizon_or_the_braking() -> None:
+    # What the daemon streams while the next solve runs: the whole MPC solution (so that a
+    # late solve does not leave it without a plan), and while braking into a hold, the braking
+    # profile down to the stop.
+    g = _guidance(goal_source=_FixedGoals([np.array([4.0, 2.0, 1.2])]))
+    t = _fly_to_explore(g)
+    pos = np.asarray(g.step(t, _state(t, HOME)).position_enu_m)
+    sol = g.solution
+    assert sol is not None
+    planned = g.planned_setpoints()
+    rate = g.params.setpoint_rate_hz
+    assert planned[0].time_s == pytest.approx(sol.t0_s)
+    assert planned[-1].time_s == pytest.approx(sol.end_s, abs=1.0 / rate)
+    assert planned[-1].time_s - planned[0].time_s > 10 * g.config.trajectory.replan_period_s
+    np.testing.assert_allclose(planned[0].position_enu_m, sol.state_at(sol.t0_s)[0:3])
+    assert g.planned_setpoints()[5].time_s == planned[5].time_s  # cached, same solution
+
+    g._hold(t + 0.1, _state(t + 0.1, pos, vel=[1.0, 0.0, 0.0]))
+    g._last_step_t = t + 0.1
+    braking = g.planned_setpoints()
+    a = g.config.trajectory.max_accel_m_s2
+    assert len(braking) > 1
+    assert braking[-1].time_s == pytest.approx(t + 0.1 + 1.0 / a)
+    np.testing.assert_allclose(braking[-1].position_enu_m, pos + np.array([0.5 / a, 0.0, 0.0]))
+    np.testing.assert_allclose(braking[-1].vel_enu_m_s, 0.0)
+
+
+def test_a_late_step_solves_the_latest_mpc_tick_only() -> None:
+    # A caller that fell 0.5 s behind (five MPC periods) gets one solve, for now, started from
+    # the last solution at that time; not five solves for times already past.
+    g = _guidance(goal_source=_FixedGoals([np.array([4.0, 2.0, 1.2])]))
+    t = _fly_to_explore(g)
+    g.step(t, _state(t, HOME))
+    period = g.config.trajectory.replan_period_s
+    solves, skipped = g.counters.mpc_solves, g.counters.mpc_ticks_skipped
+    prev = g.solution
+    assert prev is not None
+    late = t + 5 * period + 0.01
+    expected_start = prev.state_at(prev.t0_s + 5 * period)
+    g.step(late, _state(late, expected_start[0:3], vel=expected_start[3:6]))
+    assert g.counters.mpc_solves + g.counters.mpc_infeasible == solves + 1
+    assert g.counters.mpc_ticks_skipped == skipped + 4
+    assert g.solution is not None and g.solution.t0_s == pytest.approx(prev.t0_s + 5 * period)
+    np.testing.assert_allclose(g.solution.state_at(g.solution.t0_s)[0:3], expected_start[0:3],
+                               atol=1e-6)
 
 
 def test_goal_unreachable_selects_a_new_goal(monkeypatch: pytest.MonkeyPatch) -> None:
