@@ -134,6 +134,9 @@ class GuidanceCounters:
     """Turns on the spot after standing held short of unseen space."""
     creeps: int = 0
     """Paths crept along into unseen space (held again after a look-around)."""
+    mpc_kept_last: int = 0
+    """MPC ticks that flew on along the last solution after ``MpcInfeasible`` (at most
+    two in a row; the third holds and replans)."""
     mpc_ticks_skipped: int = 0
     """MPC ticks not solved because a later one was already due (the caller fell behind)."""
 
@@ -837,6 +840,11 @@ class Guidance:
             if chi0 is not None:
                 self.counters.state_resets += 1
             chi0 = _chi_of_state(state)
+            # From the measured state (after a hold, or off the plan), the path goes on from
+            # where the vehicle is along it, not from where its clock ran to meanwhile.
+            f = self._follower
+            s_clock = f.progress_at(t)
+            f.hold_at(t, f.path.project(pos, min(f.last_progress_m, s_clock) - 1.0, s_clock))
         limit = self._unseen_limit(t) if self.params.stop_short_of_unseen else None
         if self.params.stop_short_of_unseen:
             blind = self._blind_limit(t, state)
@@ -848,6 +856,21 @@ class Guidance:
         except MpcInfeasible:
             self.counters.mpc_infeasible += 1
             self._infeasible_run += 1
+            prev = self.solution
+            if (prev is not None and self._setpoints and self._phase_flying()
+                    and self._infeasible_run < _MAX_INFEASIBLE_IN_A_ROW
+                    and t + self._period <= prev.end_s + 1e-9):
+                # The last solution was feasible (corridors, limits, short of unseen space):
+                # fly on along it while the next ticks retry. Braking at once from a vehicle
+                # that had drifted inside the collision radius in a turn (tracking error
+                # 0.1-0.15 m behind the setpoint) is what ran it into the obstacle (soak
+                # worlds 7, 11, 14, 15): a step in acceleration it follows 0.1-0.2 s late.
+                self.counters.mpc_kept_last += 1
+                self._setpoints = prev.setpoints(self.params.setpoint_rate_hz, t_from_s=t,
+                                                 duration_s=self._period + 1e-9)
+                self._pred = prev.state_at(t + self._period)
+                self._pred_t = t + self._period
+                return
             self._pred = None
             self._hold(t, state)
             if self._infeasible_run >= _MAX_INFEASIBLE_IN_A_ROW:
@@ -873,6 +896,9 @@ class Guidance:
                                         duration_s=self._period + 1e-9)
         self._pred = sol.state_at(t + self._period)
         self._pred_t = t + self._period
+
+    def _phase_flying(self) -> bool:
+        return self.phase in (Phase.EXPLORE, Phase.RETURN)
 
     def _hold(self, t: float, state: VehicleState) -> None:
         """Stop and hold (the fallback of ``MpcInfeasible``): a vehicle still moving brakes at

@@ -811,12 +811,15 @@ class GuidanceParams:
     max_goal_retries: int = 8
     """New goals tried in one replanning tick after ``GoalUnreachable`` before waiting for
     the next tick. Integer in [1, 1000]. Default 8."""
-    state_reset_distance_m: float = 0.15
+    state_reset_distance_m: float = 0.08
     """The MPC starts each solve from its own previous solution (a smooth reference) unless
-    that is farther than this [m] from the measured position; then from the measured state.
-    > 0. Default 0.15: with 0.5 the MPC went on planning from where it wanted the vehicle to
-    be while the tracker ran 0.2-0.3 m wide of it in fast turns (generated worlds 10 and 14:
-    contacts at 1.2 and 1.8 m/s)."""
+    that is farther than this [m] from the measured position; then from the measured state
+    (and the path's clock from where the vehicle is along the path). > 0. Default 0.08: with
+    0.5 the MPC went on planning from where it wanted the vehicle to be while the tracker ran
+    0.2-0.3 m wide of it in fast turns (generated worlds 10 and 14: contacts at 1.2 and
+    1.8 m/s); with 0.15 the tracker's 0.1-0.15 m lag in turns (PX4's default gains) went
+    unseen until the vehicle was already inside the collision radius (soak: worlds 7, 10, 11,
+    14, 15, contacts after the MPC could no longer start there). 0.08: soak 40 of 40."""
 
     flight_floor_below_home_m: float = 0.7
     """The planner keeps to a band of heights: voxels whose centre lies more than this [m]

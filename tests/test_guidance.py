@@ -87,8 +87,13 @@ def test_mpc_infeasible_brakes_to_a_stop_and_holds(monkeypatch: pytest.MonkeyPat
     # MpcInfeasible while moving at 1.2 m/s along x: the setpoints brake along -x at the MPC's
     # acceleration limit (position, velocity and acceleration feed-forward) and then hold at
     # rest where that stops the vehicle, v^2 / (2a) ahead; standing still, it holds in place.
+    # The first two infeasible ticks in a row fly on along the last solution (a feasible
+    # plan); the third brakes.
     g = _guidance(goal_source=_FixedGoals([np.array([4.0, 2.0, 1.2])]))
     t = _fly_to_explore(g)
+    g.step(t, _state(t, HOME))
+    last = g.solution
+    assert last is not None
 
     def fail(*args: object, **kwargs: object) -> None:
         raise MpcInfeasible("test")
@@ -96,13 +101,22 @@ def test_mpc_infeasible_brakes_to_a_stop_and_holds(monkeypatch: pytest.MonkeyPat
     monkeypatch.setattr(g.mpc, "plan", fail)
     here, v = np.array([1.6, 1.4, 1.25]), 1.2
     a = g.config.trajectory.max_accel_m_s2
+    period = g.config.trajectory.replan_period_s
+    for k in (1, 2):
+        tk = t + k * period
+        kept = g.step(tk, _state(tk, last.state_at(tk)[0:3]))
+        assert g.counters.mpc_kept_last == k and g.phase is not Phase.HOLD
+        np.testing.assert_allclose(kept.position_enu_m, last.state_at(kept.time_s)[0:3],
+                                   atol=1e-9)
+    t += 2 * period + 0.01
     sp = g.step(t + 0.2, _state(t + 0.2, here, vel=[v, 0.0, 0.0]))
-    assert g.counters.mpc_infeasible >= 1
+    assert g.counters.mpc_infeasible >= 3
     assert g.phase is Phase.HOLD
     assert here[0] <= sp.position_enu_m[0] <= here[0] + v * v / (2 * a) + 1e-9
     assert 0.0 <= sp.vel_enu_m_s[0] < v
     np.testing.assert_allclose(sp.acc_enu_m_s2, [-a, 0.0, 0.0])
-    later = g.step(t + 1.0, _state(t + 1.0, here, vel=[0.0, 0.0, 0.0]))
+    later = g.planned_setpoints()[-1]  # the braking profile ends at rest at the stop point
+    assert t + 0.2 - period < later.time_s - v / a <= t + 0.2 + 1e-9  # from the MPC tick
     np.testing.assert_allclose(later.position_enu_m, here + np.array([v * v / (2 * a), 0.0, 0.0]))
     np.testing.assert_allclose(later.vel_enu_m_s, 0.0)
     np.testing.assert_allclose(later.acc_enu_m_s2, 0.0)
@@ -110,7 +124,9 @@ def test_mpc_infeasible_brakes_to_a_stop_and_holds(monkeypatch: pytest.MonkeyPat
     still = _guidance(goal_source=_FixedGoals([np.array([4.0, 2.0, 1.2])]))
     t = _fly_to_explore(still)
     monkeypatch.setattr(still.mpc, "plan", fail)
-    sp = still.step(t + 0.2, _state(t + 0.2, here))
+    for k in (1, 2, 3):
+        sp = still.step(t + k * period, _state(t + k * period, here))
+    assert still.phase is Phase.HOLD
     np.testing.assert_allclose(sp.position_enu_m, here)
     np.testing.assert_allclose(sp.vel_enu_m_s, 0.0)
 

@@ -1068,6 +1068,22 @@ class PathFollower:
         self._last_s = s
         return self.mpc.plan(t_s, chi0, self.path, s, obstacles, limit_m=limit_m)
 
+    @property
+    def last_progress_m(self) -> float:
+        """The progress [m] the last :meth:`plan` started from."""
+        return self._last_s
+
+    def hold_at(self, t_s: float, s_m: float) -> None:
+        """Set the clock back so that the progress due at ``t_s`` is ``s_m`` [m], if it is
+        further (a vehicle that braked to a hold fell behind its clock: from where it is, not
+        from where it would have been, the path goes on at the planned speed, instead of the
+        MPC sprinting to catch the clock up)."""
+        s = self.progress_at(t_s)
+        if s > s_m:
+            clock = self.mpc.clock_for(self.path)
+            self.held_s += float(clock.time_at(s)) - float(clock.time_at(max(s_m, 0.0)))
+            self._last_s = min(self._last_s, self.progress_at(t_s))
+
     def finished(self, t_s: float) -> bool:
         """Whether the horizon's end has reached the path's end (the MPC now brings the vehicle
         to rest there)."""

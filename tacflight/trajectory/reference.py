@@ -86,6 +86,27 @@ class WaypointPath:
         return pts[i] + frac[..., None] * (pts[i + 1] - pts[i])
 
 
+    def project(self, point_m: np.ndarray, s_lo_m: float = 0.0,
+                s_hi_m: float = math.inf) -> float:
+        """The arc length [m] in [``s_lo_m``, ``s_hi_m``] (clamped to the path) of the path
+        point nearest to ``point_m`` (3,) (a path that comes back near itself is looked at
+        only along that stretch)."""
+        q = np.asarray(point_m, dtype=float)
+        lo = min(max(float(s_lo_m), 0.0), self.length_m)
+        hi = min(max(float(s_hi_m), lo), self.length_m)
+        if self.n_segments == 0 or hi <= lo:
+            return lo
+        i0, i1 = int(self.segment_index(lo)), int(self.segment_index(hi))
+        a = self.points_enu_m[i0:i1 + 1]
+        b = self.points_enu_m[i0 + 1:i1 + 2]
+        d = b - a
+        s0 = self.cum_m[i0:i1 + 1]
+        frac = np.clip(np.einsum("ij,ij->i", q - a, d) / np.einsum("ij,ij->i", d, d), 0.0, 1.0)
+        s = np.clip(s0 + frac * (self.cum_m[i0 + 1:i1 + 2] - s0), lo, hi)
+        dist = np.linalg.norm(self.at(s) - q, axis=1)
+        return float(s[int(np.argmin(dist))])
+
+
 def _unit(v: np.ndarray) -> np.ndarray:
     norm = float(np.linalg.norm(v))
     return v / norm if norm > 1e-9 else np.zeros(3)

@@ -421,3 +421,19 @@ def test_setpoints_sample_the_trajectory_at_the_control_rate() -> None:
     # Between samples the state is the exact ZOH response (continuous position and velocity).
     pos = np.array([s.position_enu_m for s in sps])
     assert np.max(np.linalg.norm(np.diff(pos, axis=0), axis=1)) < 0.05
+
+
+def test_hold_at_sets_the_clock_back_to_where_the_vehicle_is() -> None:
+    # A vehicle that braked fell behind its clock: the progress due now becomes where it is
+    # (and then runs on at the planned speed from there); a vehicle ahead changes nothing.
+    mpc = TacticalMpc(TrajectoryParams(), VEHICLE)
+    path = WaypointPath(np.array([[0.0, 1.4, 1.0], [20.0, 1.4, 1.0]]))
+    follower = PathFollower(mpc, path, 0.0)
+    s5 = follower.progress_at(5.0)
+    assert s5 > 3.0
+    follower.hold_at(5.0, 1.0)
+    assert follower.progress_at(5.0) == pytest.approx(1.0, abs=0.02)
+    later = follower.progress_at(6.0) - follower.progress_at(5.0)
+    assert later == pytest.approx(mpc.clock_for(path).speed_at(1.0), rel=0.1)
+    follower.hold_at(5.0, 10.0)
+    assert follower.progress_at(5.0) == pytest.approx(1.0, abs=0.02)

@@ -93,3 +93,16 @@ def test_clock_respects_its_ramps(speed: float, accel: float, frac: float) -> No
     assert np.all(v <= speed + 1e-12) and np.all(v >= frac * speed - 1e-12)
     dv2 = np.abs(np.diff(v**2)) / np.diff(s)
     assert np.all(dv2 <= 2 * accel * (1 + 1e-9))  # v² changes at most 2 a per metre
+
+
+def test_project_finds_the_nearest_arc_length_within_a_stretch() -> None:
+    # An L: 4 m along x, then 3 m along y. A point beside the second leg projects onto it; the
+    # same point looked for only along the first leg lands at that leg's nearest point.
+    path = WaypointPath(np.array([[0.0, 0.0, 1.0], [4.0, 0.0, 1.0], [4.0, 3.0, 1.0]]))
+    q = np.array([4.3, 2.0, 1.2])
+    assert path.project(q) == pytest.approx(6.0)
+    assert path.project(q, 0.0, 3.5) == pytest.approx(3.5)
+    assert path.project(q, 5.0) == pytest.approx(6.0)
+    assert path.project(np.array([-1.0, 0.0, 1.0])) == 0.0
+    assert path.project(np.array([9.0, 9.0, 1.0])) == pytest.approx(7.0)
+    assert WaypointPath(np.array([[1.0, 1.0, 1.0]])).project(q) == 0.0
