@@ -85,7 +85,6 @@ class WaypointPath:
         pts = self.points_enu_m
         return pts[i] + frac[..., None] * (pts[i + 1] - pts[i])
 
-
     def project(self, point_m: np.ndarray, s_lo_m: float = 0.0,
                 s_hi_m: float = math.inf) -> float:
         """The arc length [m] in [``s_lo_m``, ``s_hi_m``] (clamped to the path) of the path
