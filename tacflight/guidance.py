@@ -49,7 +49,7 @@ from typing import Any, Protocol
 import numpy as np
 from scipy import ndimage
 
-from tacflight.exploration import GoalSelector
+from tacflight.exploration import GoalSelector, ViewCone
 from tacflight.mapping import FREE, OCCUPIED, UNEXPLORED, VoxelMap
 from tacflight.messages import DepthFrame, Pose, Setpoint, VehicleState, quat_from_euler
 from tacflight.params import Config, MapParams
@@ -163,7 +163,8 @@ class Guidance:
         self.map = VoxelMap(config.map.with_bounds(tuple(lo), tuple(hi)))
         self.planner = LpaStarPlanner(self.map.grid, config.planning)
         self.goals: GoalSource = (goal_source if goal_source is not None
-                                  else GoalSelector(config.exploration, self.map.grid))
+                                  else GoalSelector(config.exploration, self.map.grid,
+                                                    _view_cone(config)))
         self.mpc = TacticalMpc(config.trajectory, config.vehicle)
         self.home_enu_m = np.asarray(home_enu_m, dtype=float).copy()
         if self.home_enu_m.shape != (3,) or not np.all(np.isfinite(self.home_enu_m)):
@@ -1127,3 +1128,12 @@ def load_map(path: str | Path) -> VoxelMap:
         if len(ijk):
             vmap.set_state(ijk, value)
     return vmap
+
+
+def _view_cone(config: Config) -> ViewCone | None:
+    """The camera's view cone for viewpoint goals (``guidance.view_goals``), or None."""
+    gp, cam = config.guidance, config.camera
+    if not gp.view_goals:
+        return None
+    half = math.radians(cam.vfov_deg) / 2.0 * gp.view_fov_fraction
+    return ViewCone(slope=math.tan(half), range_m=cam.max_range_m * gp.view_fov_fraction)

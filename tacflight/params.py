@@ -864,6 +864,15 @@ class GuidanceParams:
     when looking around did not open the way (the last resort, so the mission goes on). > 0.
     Default 0.3."""
 
+    view_goals: bool = True
+    """Partitions the planner cannot reach (along the ceiling of a hall taller than the flight
+    band) are aimed at from a viewpoint: a reachable voxel from which the camera's vertical
+    field of view takes them in (:class:`tacflight.exploration.ViewCone`). False: they are
+    left out of goal selection and coverage, as Algorithm 1 has it. Default true."""
+    view_fov_fraction: float = 0.8
+    """Fraction of the camera's half vertical field of view and of its range that a viewpoint
+    uses (so the target is inside the image, not on its edge). In (0, 1]. Default 0.8."""
+
     def __post_init__(self) -> None:
         p = "guidance"
         for name in ("replan_rate_hz", "setpoint_rate_hz", "takeoff_climb_speed_m_s",
@@ -875,7 +884,9 @@ class GuidanceParams:
         check_nonnegative(f"{p}.initial_scan_rad", self.initial_scan_rad)
         check_nonnegative(f"{p}.planning_margin_m", self.planning_margin_m)
         _check_int(f"{p}.max_goal_retries", self.max_goal_retries, 1, MAX_ATTEMPTS)
-        for flag in ("unseen_above_band_is_obstacle", "stop_short_of_unseen"):
+        if not 0.0 < self.view_fov_fraction <= 1.0:
+            _fail(f"{p}.view_fov_fraction", f"must be in (0, 1], got {self.view_fov_fraction!r}")
+        for flag in ("unseen_above_band_is_obstacle", "stop_short_of_unseen", "view_goals"):
             if not isinstance(getattr(self, flag), bool):
                 _fail(f"{p}.{flag}", f"must be true or false, got {getattr(self, flag)!r}")
 

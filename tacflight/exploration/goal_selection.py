@@ -31,6 +31,25 @@ Given the leaves {P_i} of :func:`~tacflight.exploration.octree.partition`:
 Coverage (Algorithm 1, line 2): the map is covered when no accessible partition has an explored
 ratio below μ1.
 
+Viewable partitions (addition, :class:`ViewCone`): the planner keeps the vehicle to a band of
+heights, so in a hall taller than the band the partitions along the ceiling hold no reachable
+voxel. They are still observable, from below and at a distance, by a forward camera whose
+vertical field of view reaches them. With a view cone, a sufficiently unexplored partition
+without a reachable voxel is accessible when a *viewpoint* exists: a reachable voxel from which
+its *target* (the unexplored, unretired voxel of the partition nearest its barycenter) lies
+inside the cone (elevation within the cone's slope, within its range, at least
+``min_horizontal_m`` away horizontally) with no occupied voxel of the map on the line of sight.
+The goal point is then the viewpoint (among those no more than ``ring_m`` beyond the nearest
+viewing distance, the one nearest the vehicle, so the vehicle flies toward the target and faces
+it), and the goal voxel, whose mapping ends the attempt, is the target. Viewable partitions are
+considered only once every reachable partition is covered (Algorithm 1 as the paper has it
+comes first; what can only be seen is the tail of the mission), then count in the coverage
+criterion; one attempt on a viewpoint that shows nothing new retires the partition (a second
+try from the same viewpoint would show the same). A partition with no viewpoint stays
+inaccessible. Without this, measured on generated worlds with ceilings of
+3.7-4 m (flight band up to 2.2 m): missions ended "covered" at 0.92-0.95 of the observable
+voxels, the rest along the ceiling, in partitions no reachable voxel touched.
+
 Termination with unobservable volumes (:class:`GoalSelector`): the interior of a solid obstacle
 is never seen, so a partition straddling one may never reach μ1. Each goal is an *attempt* on
 its partition; an attempt ends when a new goal is selected (the goal voxel was mapped, the goal
@@ -45,6 +64,7 @@ and the loop terminates.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
@@ -87,6 +107,32 @@ class GoalChoice:
     contained: bool
     snapped: bool
     partition: Partition = field(repr=False)
+    viewpoint: bool = False
+    """Whether ``goal_enu_m`` is a viewpoint of a partition no reachable voxel touches (then
+    ``goal_voxel`` is the target seen from there, not the goal point's voxel)."""
+
+
+@dataclass(frozen=True)
+class ViewCone:
+    """What the camera of a level vehicle sees (module docstring, viewable partitions): points
+    within ``range_m`` [m] whose elevation |Δz| / Δh is at most ``slope`` (the tangent of the
+    usable half vertical field of view) and at least ``min_horizontal_m`` [m] away
+    horizontally. ``ring_m`` [m]: how far beyond the nearest viewing distance a viewpoint may
+    lie."""
+
+    slope: float
+    range_m: float
+    min_horizontal_m: float = 0.5
+    ring_m: float = 1.0
+
+    def __post_init__(self) -> None:
+        for name in ("slope", "range_m", "min_horizontal_m", "ring_m"):
+            value = getattr(self, name)
+            if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
+                raise ValueError(f"ViewCone.{name} must be a finite number > 0, got {value!r}")
+        if self.min_horizontal_m >= self.range_m:
+            raise ValueError(f"ViewCone.min_horizontal_m ({self.min_horizontal_m}) must be "
+                             f"below range_m ({self.range_m})")
 
 
 # --------------------------------------------------------------------------------------------
@@ -224,6 +270,69 @@ def is_covered(part: Partition, accessible: np.ndarray, params: ExplorationParam
     return not bool(np.any(below & np.asarray(accessible, dtype=bool)))
 
 
+def line_of_sight(occupied: np.ndarray, a_ijk: np.ndarray, b_ijk: np.ndarray) -> bool:
+    """Whether the segment between the centres of voxels ``a_ijk`` and ``b_ijk`` passes no
+    occupied voxel (both ends excluded), sampled at a quarter voxel."""
+    a = np.asarray(a_ijk, dtype=float)
+    b = np.asarray(b_ijk, dtype=float)
+    n = max(2, math.ceil(4.0 * float(np.max(np.abs(b - a)))) + 1)
+    f = np.linspace(0.0, 1.0, n)[1:-1, None]
+    cells = np.unique(np.floor(a + 0.5 + f * (b - a)).astype(np.int64), axis=0)
+    ends = (cells == np.asarray(a_ijk)).all(axis=1) | (cells == np.asarray(b_ijk)).all(axis=1)
+    cells = cells[~ends]
+    return not bool(occupied[cells[:, 0], cells[:, 1], cells[:, 2]].any())
+
+
+def find_viewpoint(
+    view: ViewCone,
+    target_ijk: np.ndarray,
+    reachable_ijk: np.ndarray,
+    reachable_m: np.ndarray,
+    occupied: np.ndarray,
+    origin_m: np.ndarray,
+    voxel_m: float,
+    position_m: np.ndarray,
+    max_checks: int = 24,
+) -> np.ndarray | None:
+    """A viewpoint voxel (3,) of ``target_ijk`` (module docstring), or None.
+
+    ``reachable_ijk``/``reachable_m``: (K, 3) the reachable voxels and their centres [m].
+    ``occupied``: the map's occupied voxels. ``position_m``: (3,) the vehicle [m]. At most
+    ``max_checks`` candidates, nearest the vehicle first, are tested for line of sight.
+    """
+    target_m = np.asarray(origin_m) + (np.asarray(target_ijk) + 0.5) * voxel_m
+    d = target_m - reachable_m
+    dh = np.hypot(d[:, 0], d[:, 1])
+    dz = np.abs(d[:, 2])
+    ok = (dh >= view.min_horizontal_m) & (dz <= view.slope * dh) & (
+        dh * dh + dz * dz <= view.range_m * view.range_m)
+    if not ok.any():
+        return None
+    idx = np.flatnonzero(ok)
+    need = np.maximum(view.min_horizontal_m, dz[idx] / view.slope)
+    ring = dh[idx] <= need + view.ring_m
+    if ring.any():
+        idx = idx[ring]
+    dist = np.linalg.norm(reachable_m[idx] - np.asarray(position_m, dtype=float), axis=1)
+    for k in idx[np.argsort(dist, kind="stable")[:max_checks]]:
+        if line_of_sight(occupied, reachable_ijk[k], target_ijk):
+            return reachable_ijk[k].copy()
+    return None
+
+
+def view_target(part: Partition, index: int, unexplored: np.ndarray) -> np.ndarray | None:
+    """The target of partition ``index``: its voxel in ``unexplored`` (unexplored and not
+    retired) nearest its barycenter, (3,), or None if it has none."""
+    lo, hi = part.lo[index], part.hi[index]
+    sl = tuple(slice(int(a), int(b)) for a, b in zip(lo, hi, strict=True))
+    cells = np.argwhere(unexplored[sl])
+    if cells.size == 0:
+        return None
+    cells += lo
+    centres = part.origin_m + (cells + 0.5) * part.voxel_size_m
+    return cells[int(np.argmin(np.linalg.norm(centres - part.barycenters_m[index], axis=1)))]
+
+
 # --------------------------------------------------------------------------------------------
 # The stateful selector (Algorithm 1's loop)
 # --------------------------------------------------------------------------------------------
@@ -234,6 +343,39 @@ class _Attempt:
     choice: GoalChoice
     key: tuple[int, ...]
     explored_at_start: int
+    max_stalls: int  # stalled attempts after which the box is retired
+
+
+class _Stands:
+    """The reachable voxels a viewpoint may be chosen among: all of them (indices and centres
+    [m]), and the top and bottom one of each column (for targets above or below all of them,
+    the best view is from the top or bottom of the band, and a column holds one of each)."""
+
+    def __init__(self, reachable: np.ndarray, grid: VoxelGrid) -> None:
+        def centres(cells: np.ndarray) -> np.ndarray:
+            return grid.origin + (cells + 0.5) * grid.voxel_size_m
+
+        self.all = np.argwhere(reachable)
+        self.all_m = centres(self.all)
+        cols = np.argwhere(reachable.any(axis=2))
+        nz = reachable.shape[2]
+        col = reachable[cols[:, 0], cols[:, 1]]
+        top = nz - 1 - np.argmax(col[:, ::-1], axis=1)
+        bottom = np.argmax(col, axis=1)
+        self.top = np.column_stack([cols, top])
+        self.top_m = centres(self.top)
+        self.bottom = np.column_stack([cols, bottom])
+        self.bottom_m = centres(self.bottom)
+        self.z_range = (int(bottom.min()), int(top.max())) if cols.size else (0, -1)
+
+    def for_target(self, target_ijk: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The candidates for a target voxel: (K, 3) indices and (K, 3) centres [m]."""
+        z = int(target_ijk[2])
+        if z > self.z_range[1]:
+            return self.top, self.top_m
+        if z < self.z_range[0]:
+            return self.bottom, self.bottom_m
+        return self.all, self.all_m
 
 
 class GoalSelector:
@@ -243,12 +385,18 @@ class GoalSelector:
     true (the voxel holding the goal has been mapped), or the planner reports the goal
     unreachable; ``None`` means the map is covered.
 
-    ``params``: μ1-μ5 and the retirement rule. ``grid``: the map's grid.
+    ``params``: μ1-μ5 and the retirement rule. ``grid``: the map's grid. ``view``: the
+    camera's view cone, which makes partitions out of the planner's reach viewable (module
+    docstring); None: only partitions holding a reachable voxel are accessible.
     """
 
-    def __init__(self, params: ExplorationParams, grid: VoxelGrid) -> None:
+    def __init__(self, params: ExplorationParams, grid: VoxelGrid,
+                 view: ViewCone | None = None) -> None:
         self.params = params
         self.grid = grid
+        self.view = view
+        self.viewpoint_goals = 0
+        """Goals that were viewpoints of partitions out of the planner's reach."""
         self.retired = np.zeros(grid.shape, dtype=bool)
         """Voxels given up as unobservable (counted as explored by Algorithms 1 and 2)."""
         self.stalls: dict[tuple[int, ...], int] = {}
@@ -315,9 +463,18 @@ class GoalSelector:
         reachable = reachable_mask(traversable, start)
         reach_table = _summed(reachable)
         # Each pass either returns a goal or retires/strikes a box: bounded by the boxes.
+        stands: _Stands | None = None
         for _ in range(10_000):
             part = self.partition(voxel_map)
             accessible = _box_sum(reach_table, part.lo, part.hi) > 0
+            views: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+            if self.view is not None and is_covered(part, accessible, self.params):
+                # What the planner can reach is covered: now what can only be seen.
+                if stands is None:
+                    stands = _Stands(reachable, self.grid)
+                views = self._viewable(part, accessible, voxel_map, stands, position_m)
+                for i in views:
+                    accessible[i] = True
             if is_covered(part, accessible, self.params):
                 self.current = None
                 return None
@@ -326,7 +483,13 @@ class GoalSelector:
                 self.current = None
                 return None
             index, i_prox, i_max, x, contained = chosen
-            goal, goal_ijk, snapped = goal_in_partition(part, index, reachable, explored)
+            if index in views:
+                target, viewpoint = views[index]
+                goal = self.grid.origin + (viewpoint + 0.5) * self.grid.voxel_size_m
+                goal_ijk, snapped = target, True
+                self.viewpoint_goals += 1
+            else:
+                goal, goal_ijk, snapped = goal_in_partition(part, index, reachable, explored)
             choice = GoalChoice(
                 goal_enu_m=goal,
                 goal_voxel=goal_ijk,
@@ -339,16 +502,41 @@ class GoalSelector:
                 contained=contained,
                 snapped=snapped,
                 partition=part,
+                viewpoint=index in views,
             )
             self.goals_selected += 1
             _, explored_now, _ = voxel_map.box_counts(choice.box_lo, choice.box_hi)
-            self._attempt = _Attempt(choice, _key(choice), int(explored_now))
+            self._attempt = _Attempt(choice, _key(choice), int(explored_now),
+                                     1 if choice.viewpoint else self.params.max_stalled_attempts)
             self.current = choice
             if not explored[tuple(goal_ijk)]:
                 return choice
             # Nothing left to see by going there: a stalled attempt straight away.
             self._end_attempt(voxel_map)
         raise RuntimeError("goal selection did not settle")  # pragma: no cover
+
+    def _viewable(self, part: Partition, reached: np.ndarray, voxel_map: VoxelMap,
+                  stands: _Stands, position_m: np.ndarray
+                  ) -> dict[int, tuple[np.ndarray, np.ndarray]]:
+        """{partition index: (target voxel, viewpoint voxel)} for the sufficiently unexplored
+        partitions without a reachable voxel that have a viewpoint (module docstring)."""
+        assert self.view is not None
+        out: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        todo = np.flatnonzero(sufficiently_unexplored(part, self.params) & ~reached)
+        if todo.size == 0 or stands.all.size == 0:
+            return out
+        unexplored = ~(np.asarray(voxel_map.explored) | self.retired)
+        occupied = np.asarray(voxel_map.occupied)
+        for i in todo:
+            target = view_target(part, int(i), unexplored)
+            if target is None:
+                continue
+            cells, centres = stands.for_target(target)
+            viewpoint = find_viewpoint(self.view, target, cells, centres, occupied,
+                                       self.grid.origin, self.grid.voxel_size_m, position_m)
+            if viewpoint is not None:
+                out[int(i)] = (target, viewpoint)
+        return out
 
     def _end_attempt(self, voxel_map: VoxelMap) -> None:
         attempt = self._attempt
@@ -363,7 +551,7 @@ class GoalSelector:
             return
         stalls = self.stalls.get(attempt.key, 0) + 1
         self.stalls[attempt.key] = stalls
-        if stalls >= self.params.max_stalled_attempts:
+        if stalls >= attempt.max_stalls:
             sl = tuple(slice(int(a), int(b)) for a, b in zip(lo, hi, strict=True))
             explored = np.asarray(voxel_map.explored)
             self.retired[sl] |= ~explored[sl]

@@ -8,14 +8,16 @@ import pytest
 from tacflight.exploration import (
     GoalSelector,
     Partition,
+    ViewCone,
     choose_partition,
+    find_viewpoint,
     goal_in_partition,
     is_covered,
     proximal_index,
     reachable_mask,
     sufficiently_unexplored,
 )
-from tacflight.exploration.goal_selection import blend_point
+from tacflight.exploration.goal_selection import blend_point, line_of_sight
 from tacflight.mapping import FREE, OCCUPIED, VoxelMap
 from tacflight.params import ExplorationParams, MapParams, PlanningParams
 from tacflight.planning import traversable
@@ -286,3 +288,122 @@ def test_exploration_table_loads_from_toml(tmp_path) -> None:
     path.write_text("[exploration]\ncoverage_ratio = 2.0\n")
     with pytest.raises(ValueError, match="exploration.coverage_ratio"):
         load_config(path)
+
+
+# --------------------------------------------------------------------------------------------
+# Viewable partitions (ViewCone): out of the planner's reach, seen from a viewpoint
+# --------------------------------------------------------------------------------------------
+
+TALL_CONE = ViewCone(slope=0.5, range_m=6.0, min_horizontal_m=0.5, ring_m=1.0)
+
+
+def tall_hall() -> tuple[VoxelMap, np.ndarray]:
+    """An 8 x 4 x 4 m hall of 0.25 m voxels, explored below 2 m, unexplored above; the planner
+    may only fly below 1.5 m (the flight band), so nothing above is reachable."""
+    vm = VoxelMap(MapParams(voxel_size_m=VOXEL, bounds_min_m=(0, 0, 0), bounds_max_m=(8, 4, 4)))
+    ijk = np.argwhere(np.ones(vm.shape, dtype=bool))
+    vm.set_state(ijk[ijk[:, 2] < 8], FREE)
+    trav = np.zeros(vm.shape, dtype=bool)
+    trav[:, :, 2:6] = True
+    return vm, trav
+
+
+def test_line_of_sight_is_blocked_by_an_occupied_voxel_only() -> None:
+    occ = np.zeros((10, 3, 3), dtype=bool)
+    a, b = np.array([0, 1, 1]), np.array([9, 1, 1])
+    assert line_of_sight(occ, a, b)
+    occ[5, 1, 1] = True
+    assert not line_of_sight(occ, a, b)
+    occ[5, 1, 1] = False
+    occ[0, 1, 1] = occ[9, 1, 1] = True  # the ends themselves do not block
+    assert line_of_sight(occ, a, b)
+
+
+def test_viewpoint_sees_the_target_within_the_cone_nearest_the_vehicle() -> None:
+    vm, trav = tall_hall()
+    cells = np.argwhere(trav)
+    centres = vm.grid.origin + (cells + 0.5) * VOXEL
+    target = np.array([16, 8, 10])  # (4.1, 2.1, 2.6) m: seen from 2.5 m away or more
+    vehicle = np.array([1.0, 2.0, 1.0])
+    vp = find_viewpoint(TALL_CONE, target, cells, centres, vm.occupied, vm.grid.origin, VOXEL,
+                        vehicle)
+    assert vp is not None and trav[tuple(vp)]
+    d = (target - vp) * VOXEL
+    dh, dz = float(np.hypot(d[0], d[1])), abs(float(d[2]))
+    assert dz <= TALL_CONE.slope * dh and dh <= dz / TALL_CONE.slope + TALL_CONE.ring_m
+    assert vp[0] < target[0]  # on the vehicle's side of the target
+    # No valid viewpoint in the ring is nearer the vehicle.
+    dd = (target - cells) * VOXEL
+    dh_all = np.hypot(dd[:, 0], dd[:, 1])
+    dz_all = np.abs(dd[:, 2])
+    ok = (dh_all >= 0.5) & (dz_all <= 0.5 * dh_all) & (dh_all <= dz_all / 0.5 + 1.0)
+    best = np.linalg.norm(centres[ok] - vehicle, axis=1).min()
+    assert np.linalg.norm(vm.grid.origin + (vp + 0.5) * VOXEL - vehicle) == pytest.approx(best)
+
+
+def test_no_viewpoint_through_a_wall_or_out_of_the_cone() -> None:
+    vm, trav = tall_hall()
+    cells = np.argwhere(trav)
+    centres = vm.grid.origin + (cells + 0.5) * VOXEL
+    target = np.array([16, 8, 10])
+    narrow = ViewCone(slope=0.1, range_m=6.0)  # nothing that low sees 1.25 m up within 6 m
+    assert find_viewpoint(narrow, target, cells, centres, vm.occupied, vm.grid.origin, VOXEL,
+                          np.ones(3)) is None
+    # A box of occupied voxels around the target hides it from everywhere.
+    box = np.argwhere(np.ones((5, 5, 4), dtype=bool)) + np.array([14, 6, 8])
+    shell = box[(np.abs(box[:, :2] - target[:2]) == 2).any(axis=1) | (box[:, 2] == 8)]
+    vm.set_state(shell, OCCUPIED)
+    assert find_viewpoint(TALL_CONE, target, cells, centres, vm.occupied, vm.grid.origin,
+                          VOXEL, np.ones(3)) is None
+
+
+def test_partition_out_of_reach_is_aimed_at_from_a_viewpoint() -> None:
+    vm, trav = tall_hall()
+    params = ExplorationParams(split_min_explored_voxels=1, min_half_edge_m=1.0)
+    position = np.array([1.0, 2.0, 1.0])
+    # Algorithm 1 alone: nothing unexplored is reachable, so the map counts as covered.
+    assert GoalSelector(params, vm.grid).select(vm, position, np.zeros(3), trav) is None
+    selector = GoalSelector(params, vm.grid, TALL_CONE)
+    choice = selector.select(vm, position, np.zeros(3), trav)
+    assert choice is not None and choice.viewpoint and selector.viewpoint_goals == 1
+    goal_ijk = vm.grid.index_of(choice.goal_enu_m.reshape(1, 3))[0]
+    assert trav[tuple(goal_ijk)]  # the goal point is one the planner can reach
+    v = choice.goal_voxel  # the target, whose mapping ends the attempt, is in the partition
+    assert np.all(v >= choice.box_lo) and np.all(v < choice.box_hi)
+    assert not vm.explored[tuple(v)] and v[2] >= 8
+    d = (v + 0.5) * VOXEL - choice.goal_enu_m
+    assert abs(d[2]) <= TALL_CONE.slope * float(np.hypot(d[0], d[1]))
+    assert not selector.goal_detected(vm)
+    vm.set_state(v.reshape(1, 3), FREE)
+    assert selector.goal_detected(vm)
+
+
+def test_viewed_partitions_that_stay_unseen_are_retired_and_the_loop_terminates() -> None:
+    vm, trav = tall_hall()
+    params = ExplorationParams(split_min_explored_voxels=1, min_half_edge_m=1.0)
+    selector = GoalSelector(params, vm.grid, TALL_CONE)
+    position = np.array([1.0, 2.0, 1.0])
+    results = [selector.select(vm, position, np.zeros(3), trav) for _ in range(400)]
+    assert results[-1] is None
+    assert selector.boxes_retired > 0 and selector.retired[:, :, 8:].any()
+    assert not selector.retired[:, :, :8].any()
+
+
+@pytest.mark.parametrize(("kwargs", "name"), [
+    ({"slope": 0.0}, "slope"), ({"range_m": float("nan")}, "range_m"),
+    ({"min_horizontal_m": 7.0}, "min_horizontal_m"), ({"ring_m": -1.0}, "ring_m")])
+def test_bad_view_cone_names_the_field(kwargs: dict, name: str) -> None:
+    base = {"slope": 0.5, "range_m": 6.0}
+    with pytest.raises(ValueError, match=name):
+        ViewCone(**(base | kwargs))
+
+
+def test_reachable_partitions_come_before_viewable_ones() -> None:
+    vm, trav = tall_hall()
+    ijk = np.argwhere(np.ones(vm.shape, dtype=bool))
+    vm.set_state(ijk[(ijk[:, 0] >= 24) & (ijk[:, 2] < 8)], 0)  # the far end, within reach
+    params = ExplorationParams(split_min_explored_voxels=1, min_half_edge_m=1.0)
+    selector = GoalSelector(params, vm.grid, TALL_CONE)
+    choice = selector.select(vm, np.array([1.0, 2.0, 1.0]), np.zeros(3), trav)
+    assert choice is not None and not choice.viewpoint
+    assert trav[tuple(choice.goal_voxel)] and choice.goal_voxel[0] >= 24
