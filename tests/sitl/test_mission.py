@@ -40,3 +40,29 @@ def test_same_seed_same_figures() -> None:
 def test_unknown_planner_is_an_error() -> None:
     with pytest.raises(ValueError, match="planner"):
         run_mission(load_world("test_room"), load_config(None), planner="nope")
+
+
+def tall_room():
+    """An 8 x 6 m room with a 4.2 m ceiling, more than 2 m above the flight band (home 1.2 m,
+    band up to 2.2 m), and a cupboard against one wall."""
+    from sitl.world import Box, World
+
+    return World(name="tall-room", bounds_min_m=(0.0, 0.0, 0.0), bounds_max_m=(8.0, 6.0, 4.2),
+                 start_m=(1.5, 3.0, 1.2), boxes=(Box((5.0, 0.0, 0.0), (6.0, 1.0, 2.0)),))
+
+
+@pytest.mark.slow
+def test_a_ceiling_above_the_flight_band_is_covered_from_viewpoints() -> None:
+    import dataclasses
+
+    cfg = load_config("tactical-greedy")
+    with_views = run_mission(tall_room(), cfg, max_sim_time_s=600.0)
+    f = with_views.figures
+    assert f["terminated"] == "covered" and f["collisions"] == 0 and f["landed"]
+    assert f["coverage"] >= 0.97
+    assert with_views.guidance.goals.viewpoint_goals > 0
+    # Algorithm 1 alone leaves the partitions along the ceiling out: it stops short of 0.97.
+    no_views = dataclasses.replace(cfg, guidance=dataclasses.replace(cfg.guidance,
+                                                                     view_goals=False))
+    g = run_mission(tall_room(), no_views, max_sim_time_s=600.0).figures
+    assert g["terminated"] == "covered" and g["coverage"] < 0.97
