@@ -511,10 +511,16 @@ class TrajectoryParams:
     """Cap on g_barrier⁻¹ of (23) (addition: the barrier is normalized to 1 at hover, and where
     the previous solution breaches a limit it has no finite inverse). >= 1. Default 100."""
     max_speed_m_s: float = 1.5
-    """Addition: box bound on each velocity component [m/s] (the paper sets none). > 0.
+    """Addition: bound on each velocity component and on the horizontal speed (an octagon of
+    faces at this value, so |ṙ_h| <= 1.08 times it) [m/s] (the paper sets none). > 0.
     Default 1.5: at 2.0 the soak found the vehicle turning back at 2 m/s toward a wall 1 m
     away when a new path reversed it; the tracker brakes at about 2.3 m/s², so 2 m/s needs
     0.87 m to stop, 1.5 m/s 0.49 m (office reckless: a contact at 2.0, none at 1.5)."""
+    max_descent_speed_m_s: float = 1.0
+    """Addition: bound on the descent rate [m/s] (PX4's MPC_Z_VEL_MAX_DN); climbs keep
+    ``max_speed_m_s``. > 0. Default 1.0: generated world 2 (tactical) dived at 1.25 m/s
+    toward the floor, 1.9 m/s in all, and could not stop in the room the collision radius
+    left."""
     max_accel_m_s2: float = 3.0
     """Addition: box bound on each acceleration component [m/s²]. > 0. Default 3.0."""
     max_jerk_m_s3: float = 15.0
@@ -617,6 +623,7 @@ class TrajectoryParams:
                     lo_open=True)
         check_range(f"{p}.barrier_weight_max", self.barrier_weight_max, 1.0, 1e8)
         check_positive(f"{p}.max_speed_m_s", self.max_speed_m_s)
+        check_positive(f"{p}.max_descent_speed_m_s", self.max_descent_speed_m_s)
         check_positive(f"{p}.max_jerk_m_s3", self.max_jerk_m_s3)
         check_positive(f"{p}.max_yaw_rate_rad_s", self.max_yaw_rate_rad_s)
         check_positive(f"{p}.max_yaw_accel_rad_s2", self.max_yaw_accel_rad_s2)

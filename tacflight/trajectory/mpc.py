@@ -21,14 +21,19 @@ Constraints (rows of A, l <= A z <= u; per step j = 1 … N the rows are grouped
   r̈_N = â(d2(p(σ + ν_s), O)) d̂ of (24)-(26); at the path's last waypoint also ṙ_N = 0
   (addition: come to rest). Yaw (18): |ψ_j - ψ_f| <= ψ_max (widened to the current offset plus
   0.2 rad while the vehicle turns toward ψ_f, so the problem stays feasible). Additions: speed,
-  acceleration, jerk and yaw-rate bounds per component, and a bound on the yaw acceleration
-  ψ̈_j = A_ψ,0 ψ_j + A_ψ,1 ψ̇_j + B_ψ λ_j (one row a step: a quadrotor's yaw authority is small,
-  and ψ̈ is what the propellers' differential thrust has to produce); over the first stride
+  acceleration, jerk and yaw-rate bounds per component (the descent rate bounded apart, as
+  PX4's MPC_Z_VEL_MAX_DN), the horizontal speed within an octagon of faces at the speed bound
+  (the box's faces and 2 rows a step on the diagonals, |ṙ_x ± ṙ_y| / √2 <= v_max: so
+  |ṙ_h| <= v_max / cos(π/8), where the box alone let it reach √2 v_max on a diagonal), and a
+  bound on the yaw acceleration ψ̈_j = A_ψ,0 ψ_j + A_ψ,1 ψ̇_j + B_ψ λ_j (one row a step: a
+  quadrotor's yaw authority is small, and ψ̈ is what the propellers' differential thrust has
+  to produce); over the first stride
   each bound is widened to the current value if that lies outside it (an initial state just
   outside a bound must not make the problem infeasible);
 * collision (17): the n_coll half-spaces of a corridor (:mod:`tacflight.trajectory.corridor`)
-  on r_j: step j gets the corridor of the path segment the vehicle is due on at t + j ΔT (arc
-  length s(τ + j ΔT)). Corridors are built on the planner's segments, which are clear
+  on r_j: step j gets
+  the corridor of the path segment the vehicle is due on at t + j ΔT (arc length
+  s(τ + j ΔT)). Corridors are built on the planner's segments, which are clear
   of obstacles, never on chords between stride ends (those cut corners), and are cached until
   the path or the map changes; since their normals are fixed, a step's corridor lives in the
   bounds only;
@@ -139,6 +144,13 @@ _YAW_TARGET_MIN_M = 0.25
 """Below this horizontal distance to the horizon's end point the yaw target is kept [m]."""
 _N_ENV = 8
 """Rows of the tilt envelope a step."""
+_CLOCK_DESCENT_FRACTION = 0.8
+"""The path's clock goes down steep segments at this fraction of the descent bound, leaving
+the MPC room to catch up with it."""
+_N_SPEED = 2
+"""Rows of the horizontal speed bound a step: the two diagonal pairs of faces of an octagon at
+``max_speed_m_s`` whose faces along the axes are the velocity box itself (duplicating those
+rows, 8 rows a step, took OSQP 45 % more iterations on the office tour)."""
 _RHO_GAIN = 1.5
 """Warm solves start with ρ = this times a running (geometric, weight ``_RHO_SMOOTHING``) mean
 of OSQP's ρ estimates at the ends of the previous solves. Measured on the office bench (2,840
@@ -406,7 +418,8 @@ class TacticalMpc:
         self.n_vars = _NZ * n_steps + N_STATES
         self.n_corr_rows = len(self.normals)
         self.n_env_rows = _N_ENV if p.envelope_constraints else 0
-        self.rows_per_step = 2 * N_STATES + self.n_corr_rows + self.n_env_rows + 1
+        self.rows_per_step = (2 * N_STATES + self.n_corr_rows + self.n_env_rows + _N_SPEED
+                              + 1)
         self.n_rows = N_STATES + n_steps * self.rows_per_step
 
         self._r_r = np.asarray(p.weight_r, dtype=float).reshape(3, 3)
@@ -493,6 +506,16 @@ class TacticalMpc:
             nonzero = np.broadcast_to(coef != 0.0, env_rows.shape)
             add(env_rows[nonzero], env_cols[nonzero],
                 np.broadcast_to(coef, env_rows.shape)[nonzero])
+        # horizontal speed: -v_max <= c_i·ṙ_h <= v_max along the two diagonals; with the
+        # per-component box (the faces along the axes) an octagon about the circle
+        coef = np.array([[1.0, 1.0], [1.0, -1.0]]) / math.sqrt(2.0)
+        self._speed_coef = coef
+        kk, cc = np.meshgrid(np.arange(_N_SPEED), np.arange(2), indexing="ij")
+        first_spd = 2 * N_STATES + self.n_corr_rows + self.n_env_rows
+        spd_rows = row0[:, None, None] + first_spd + kk[None]
+        spd_cols = xj[:, None, None] + VEL.start + cc[None]
+        nonzero = np.broadcast_to(coef != 0.0, spd_rows.shape)
+        add(spd_rows[nonzero], spd_cols[nonzero], np.broadcast_to(coef, spd_rows.shape)[nonzero])
         # yaw acceleration of step j - 1: ψ̈ = A_ψ,0 ψ + A_ψ,1 ψ̇ + B_ψ λ (the last row)
         yaw_row = row0 + self.rows_per_step - 1
         coef = self.model.feedback[3]
@@ -590,7 +613,8 @@ class TacticalMpc:
         if self._clock is None or self._clock.path is not path:
             p = self.params
             self._clock = PathClock(path, self.nominal_speed_m_s, p.path_accel_m_s2,
-                                    p.corner_speed_fraction_min)
+                                    p.corner_speed_fraction_min,
+                                    _CLOCK_DESCENT_FRACTION * p.max_descent_speed_m_s)
         return self._clock
 
     def corridor_for_segment(self, path: WaypointPath, index: int,
@@ -943,6 +967,7 @@ class TacticalMpc:
         box_hi = np.empty((n_steps, N_STATES))
         box_lo[:, POS], box_hi[:, POS] = -_INF, _INF
         box_lo[:, VEL], box_hi[:, VEL] = -p.max_speed_m_s, p.max_speed_m_s
+        box_lo[:, VEL.stop - 1] = -p.max_descent_speed_m_s
         box_lo[:, ACC], box_hi[:, ACC] = -p.max_accel_m_s2, p.max_accel_m_s2
         box_lo[:, ACC.stop - 1], box_hi[:, ACC.stop - 1] = self._acc_z_bounds
         box_lo[:, JERK], box_hi[:, JERK] = -p.max_jerk_m_s3, p.max_jerk_m_s3
@@ -969,6 +994,13 @@ class TacticalMpc:
             env_hi = np.full((n_steps, _N_ENV), self._env_rhs)
             env_hi[first] = np.maximum(env_hi[first], self._env_coef @ x0[ACC])
             blk_hi[:, e0 : e0 + _N_ENV] = env_hi
+        v0 = c0 + self.n_corr_rows + self.n_env_rows
+        spd_hi = np.full((n_steps, _N_SPEED), p.max_speed_m_s)
+        spd0 = self._speed_coef @ x0[VEL.start:VEL.start + 2]
+        spd_hi[first] = np.maximum(spd_hi[first], spd0)
+        blk_lo[:, v0 : v0 + _N_SPEED] = np.minimum(-p.max_speed_m_s, np.where(
+            np.arange(n_steps)[:, None] < n_t, spd0[None, :], -p.max_speed_m_s))
+        blk_hi[:, v0 : v0 + _N_SPEED] = spd_hi
         blk_lo[:, -1] = -p.max_yaw_accel_rad_s2
         blk_hi[:, -1] = p.max_yaw_accel_rad_s2
         return lo, hi
@@ -1020,7 +1052,10 @@ class TacticalMpc:
             return f"collision half-space (17) {k - 2 * N_STATES} at step {step}"
         if k == self.rows_per_step - 1:
             return f"bound on the yaw acceleration at step {step - 1}"
-        return f"tilt envelope row {k - 2 * N_STATES - self.n_corr_rows} at step {step}"
+        k_env = k - 2 * N_STATES - self.n_corr_rows
+        if k_env < self.n_env_rows:
+            return f"tilt envelope row {k_env} at step {step}"
+        return f"horizontal speed row {k_env - self.n_env_rows} at step {step}"
 
 
 class PathFollower:

@@ -171,19 +171,25 @@ class PathClock:
     between consecutive ones in n_t ΔT; with waypoints due every n_t ΔT under this profile that
     also holds where the path turns sharply (addition). ``time_at``/``s_at`` convert between arc
     length [m] and time since the start of the path [s], by the trapezoid rule on a 5 cm grid.
+    ``descent_m_s``: on a descending segment of unit direction d the speed is at most
+    ``descent_m_s`` / |d_z| (addition: the MPC bounds the descent rate, and a clock due faster
+    than that down a steep segment would leave the horizon's end out of reach).
     """
 
     path: WaypointPath
     speed_m_s: float
     accel_m_s2: float
     min_fraction: float
+    descent_m_s: float = math.inf
     _s: np.ndarray = field(init=False, repr=False)
     _t: np.ndarray = field(init=False, repr=False)
     _speed: np.ndarray = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
-        if not (self.speed_m_s > 0 and self.accel_m_s2 > 0 and 0 < self.min_fraction <= 1):
-            raise ValueError("PathClock needs speed > 0, accel > 0 and 0 < min_fraction <= 1")
+        if not (self.speed_m_s > 0 and self.accel_m_s2 > 0 and 0 < self.min_fraction <= 1
+                and self.descent_m_s > 0):
+            raise ValueError("PathClock needs speed > 0, accel > 0, 0 < min_fraction <= 1 and "
+                             "descent > 0")
         path = self.path
         length = path.length_m
         n = max(2, int(np.ceil(length / 0.05)) + 1)
@@ -200,6 +206,18 @@ class PathClock:
             caps_s += list(path.cum_m[1:-1])
             caps_v += list(frac * v_nom)
         v = np.full(n, v_nom)
+        if math.isfinite(self.descent_m_s) and path.n_segments >= 1:
+            d = np.diff(pts, axis=0)
+            norm = np.linalg.norm(d, axis=1)
+            sink = np.where(norm > 0, -d[:, 2] / np.maximum(norm, 1e-12), 0.0)
+            seg_cap = np.where(sink > 0, self.descent_m_s / np.maximum(sink, 1e-12), np.inf)
+            seg = np.clip(np.searchsorted(path.cum_m, s, side="right") - 1, 0,
+                          path.n_segments - 1)
+            # a grid point bounds the interpolation on both sides: it takes the caps of the
+            # segments its neighbours lie on too
+            near = np.minimum(seg_cap[seg], np.minimum(seg_cap[np.r_[seg[:1], seg[:-1]]],
+                                                        seg_cap[np.r_[seg[1:], seg[-1:]]]))
+            v = np.minimum(v, near)
         # v(s) = min over caps of sqrt(v_i^2 + 2 a |s - s_i|): a forward and a backward sweep.
         cap = np.full(n, np.inf)
         idx = np.clip(np.searchsorted(s, caps_s), 0, n - 1)

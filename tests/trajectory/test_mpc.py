@@ -256,6 +256,37 @@ def test_a_limit_ends_the_horizon_at_rest_there_and_holds_the_clock() -> None:
         mpc.plan(t, chi, path, 3.0, PointObstacles([]), limit_m=math.nan)
 
 
+def test_the_qp_bounds_the_horizontal_speed_by_an_octagon() -> None:
+    # The per-component box alone allows 1.5 x 1.41 = 2.12 m/s on a diagonal; the octagon's
+    # rows keep |ṙ_h| within 1.5 / cos(22.5°) = 1.62 m/s after the first stride.
+    mpc = TacticalMpc(RECKLESS, VEHICLE)
+    path = WaypointPath(np.array([[0.0, 0.0, 1.2], [30.0, 30.0, 1.2]]))
+    mpc.plan(0.0, chi_from_kinematics([0.0, 0.0, 1.2]), path, 0.0, PointObstacles([]))
+    _, _, a, lo, hi = mpc.last_qp
+    n_t = RECKLESS.steps_per_stride
+    for step, v in ((n_t + 5, (1.2, 1.2)), (2 * n_t, (-1.3, 1.3)), (n_t + 1, (1.5, -1.5))):
+        z = np.zeros(mpc.n_vars)
+        z[18 * step + 3 : 18 * step + 5] = v  # χ_step's horizontal velocity
+        az = a @ z
+        rows = [r for r in np.flatnonzero((az > hi + 1e-9) | (az < lo - 1e-9))
+                if mpc.describe_row(int(r)).startswith("horizontal speed row")]
+        assert rows and all(f"at step {step}" in mpc.describe_row(int(r)) for r in rows)
+    z = np.zeros(mpc.n_vars)
+    z[18 * (n_t + 5) + 3] = 1.5  # along an axis the bound is the box's
+    speed_rows = [r for r in range(mpc.n_rows)
+                  if mpc.describe_row(r).startswith("horizontal speed row")]
+    az = (a @ z)[speed_rows]
+    assert np.all((az <= hi[speed_rows] + 1e-9) & (az >= lo[speed_rows] - 1e-9))
+
+
+def test_descent_rate_is_bounded_and_the_clock_goes_down_within_it() -> None:
+    _, sols = fly(RECKLESS, WaypointPath(np.array([[0.0, 0.0, 12.0], [0.5, 0.0, 0.5]])),
+                  PointObstacles([]), 10.0)
+    vz = np.concatenate([s.states[:, 5] for s in sols])
+    assert vz.min() >= -RECKLESS.max_descent_speed_m_s - 0.01
+    assert vz.min() <= -0.7 * RECKLESS.max_descent_speed_m_s  # it does go down at speed
+
+
 # --------------------------------------------------------------------------------------------
 # Failures
 # --------------------------------------------------------------------------------------------
@@ -365,9 +396,11 @@ def test_warm_solves_carry_rho_and_beat_a_fresh_setup_of_the_same_qp() -> None:
         fresh.setup(*mpc.last_qp, **mpc.osqp_settings())
         res = fresh.solve(raise_error=False)
         assert res.info.status == "solved"
-        # the last QP as returned is the one OSQP solved: the fresh solve agrees with the plan
-        lam = np.asarray(res.x)[: 18 * TACTICAL.horizon_steps].reshape(-1, 18)[:, 14:]
-        np.testing.assert_allclose(lam, sol.inputs, atol=0.05)
+        # the last QP as returned is the one OSQP solved: the fresh solve's trajectory agrees
+        # with the plan to 5 mm (its inputs, the snap, only to OSQP's tolerance on a near-flat
+        # optimum: up to 0.07 m/s⁴ apart)
+        pos = np.asarray(res.x)[: 18 * TACTICAL.horizon_steps].reshape(-1, 18)[:, :3]
+        np.testing.assert_allclose(pos, sol.states[:-1, POS] - sol.offset[POS], atol=0.005)
         warm.append(sol.info.iterations)
         cold.append(res.info.iter)
         fresh = osqp.OSQP()

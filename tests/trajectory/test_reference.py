@@ -84,6 +84,20 @@ def test_clock_slows_at_corners_and_is_invertible() -> None:
     assert np.all(np.diff(clock.time_at(s)) > 0)
 
 
+def test_clock_goes_down_steep_segments_within_the_descent_rate() -> None:
+    # Level, then down at 60° below the horizontal (sink 0.87 of the speed), then up again.
+    drop = 4.0 * math.tan(math.radians(60.0))
+    path = WaypointPath(np.array([[0.0, 0, 8], [6, 0, 8], [10, 0, 8 - drop], [16, 0, 10]]))
+    clock = PathClock(path, 1.0, 0.5, 0.25, descent_m_s=0.5)
+    a, b = path.cum_m[1], path.cum_m[2]
+    s = np.linspace(a, b, 50)
+    assert np.all(clock.speed_at(s) * math.sin(math.radians(60.0)) <= 0.5 + 1e-9)
+    assert clock.speed_at(3.0) == pytest.approx(1.0)  # level: the nominal speed
+    assert clock.speed_at(b + 3.0) == pytest.approx(1.0)  # climbing: not limited
+    with pytest.raises(ValueError, match="descent"):
+        PathClock(path, 1.0, 0.5, 0.25, descent_m_s=0.0)
+
+
 @given(st.floats(0.2, 3.0), st.floats(0.1, 2.0), st.floats(0.05, 1.0))
 def test_clock_respects_its_ramps(speed: float, accel: float, frac: float) -> None:
     path = WaypointPath(np.array([[0.0, 0, 1], [4, 0, 1], [4, 4, 1]]))
