@@ -552,6 +552,21 @@ class TrajectoryParams:
     """Distance [m] the trajectory keeps from every obstacle point (the centre of a voxel in
     O): the vehicle's radius plus half a voxel (0.25 + 0.1, the planner's clearance). > 0.
     Default 0.35."""
+    tracking_lag_s: float = 0.15
+    """τ [s], addition: the collision constraints (17) hold where the autopilot will have the
+    vehicle, not only where the setpoint is: n·(r_j + τ (ṙ_{j-k} - ṙ_j)) <= b, k steps of
+    ``tracking_lag_window_s``. An autopilot follows an acceleration change τ late (PX4's
+    attitude loop: about 1 / MC_ROLL_P = 0.15 s), so after its setpoint's velocity changed by
+    Δv the vehicle runs about τ Δv on along the old velocity until its velocity loop catches
+    up: in a braking turn it is that far off toward the obstacle it turns from (measured in
+    the SITL: 0.37 m/s behind and 0.15 m off after braking 2.5 m/s² for 0.3 s). Braking
+    toward an obstacle, or turning away from it, then starts τ Δv earlier. A constant
+    constraint matrix; the lag term is the same time-invariant row in consecutive solves.
+    In [0, 1] (0: the paper's constraint). Default 0.15."""
+    tracking_lag_window_s: float = 0.5
+    """k ΔT [s]: the velocity change of the lag term (``tracking_lag_s``) is over this window
+    (PX4's velocity loop, MPC_XY_VEL_P_ACC = 1.8 /s, has caught up with a change after about
+    this long). At least one step. Default 0.5."""
     corridor_half_width_m: float = 1.0
     """The corridor of a path segment lies within the segment's axis-aligned bounding box grown
     by this much [m]; obstacle points are gathered in it grown by ``collision_radius_m``
@@ -637,6 +652,9 @@ class TrajectoryParams:
                                               f"{self.corridor_directions!r}")
         check_positive(f"{p}.collision_radius_m", self.collision_radius_m)
         check_positive(f"{p}.corridor_half_width_m", self.corridor_half_width_m)
+        check_range(f"{p}.tracking_lag_s", self.tracking_lag_s, 0.0, 1.0)
+        check_range(f"{p}.tracking_lag_window_s", self.tracking_lag_window_s, self.dt_s,
+                    10.0)
         if not self.corridor_half_width_m > self.collision_radius_m:
             _fail(f"{p}.corridor_half_width_m", f"must be > {p}.collision_radius_m "
                                                 f"({self.collision_radius_m!r}), got "

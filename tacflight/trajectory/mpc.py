@@ -31,7 +31,8 @@ Constraints (rows of A, l <= A z <= u; per step j = 1 … N the rows are grouped
   each bound is widened to the current value if that lies outside it (an initial state just
   outside a bound must not make the problem infeasible);
 * collision (17): the n_coll half-spaces of a corridor (:mod:`tacflight.trajectory.corridor`)
-  on r_j: step j gets
+  on r_j (with ``tracking_lag_s`` τ > 0 on r_j + τ (ṙ_{j-k} - ṙ_j), where the autopilot will
+  have the vehicle, see that parameter): step j gets
   the corridor of the path segment the vehicle is due on at t + j ΔT (arc length
   s(τ + j ΔT)). Corridors are built on the planner's segments, which are clear
   of obstacles, never on chords between stride ends (those cut corners), and are cached until
@@ -387,6 +388,8 @@ class TacticalMpc:
         self.normals = corridor_normals(params.corridor_directions)
         self.nominal_speed_m_s = params.waypoint_spacing_m / (params.steps_per_stride
                                                               * params.dt_s)
+        self.lag_window_steps = max(1, round(params.tracking_lag_window_s / params.dt_s))
+        """k of the lag-aware collision rows (``tracking_lag_window_s`` in steps)."""
         self._solver: osqp.OSQP | None = None
         self._prev: MpcSolution | None = None
         self._prev_y: np.ndarray | None = None
@@ -492,6 +495,14 @@ class TacticalMpc:
         nonzero = np.broadcast_to(self.normals != 0.0, corr_rows.shape)
         add(corr_rows[nonzero], corr_cols[nonzero],
             np.broadcast_to(self.normals, corr_rows.shape)[nonzero])
+        if p.tracking_lag_s > 0.0:
+            # n·(r_j + τ (ṙ_{j-k} - ṙ_j)): -τ n on χ_j's velocity, +τ n on χ_{j-k}'s
+            # (χ_0's, the initial state, while j < k)
+            lag_n = p.tracking_lag_s * np.broadcast_to(self.normals, corr_rows.shape)
+            back = _NZ * np.maximum(steps + 1 - self.lag_window_steps, 0)
+            add(corr_rows[nonzero], (corr_cols + VEL.start)[nonzero], -lag_n[nonzero])
+            add(corr_rows[nonzero],
+                (back[:, None, None] + VEL.start + cc[None])[nonzero], lag_n[nonzero])
         if self.n_env_rows:
             beta = min(self.vehicle.max_roll_rad, self.vehicle.max_pitch_rad)
             k = math.cos(math.pi / 8) * math.tan(beta)

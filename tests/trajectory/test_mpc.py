@@ -287,6 +287,42 @@ def test_descent_rate_is_bounded_and_the_clock_goes_down_within_it() -> None:
     assert vz.min() <= -0.7 * RECKLESS.max_descent_speed_m_s  # it does go down at speed
 
 
+def wall_ahead(x_m: float = 3.1) -> PointObstacles:
+    """A wall of 0.2 m voxel centres across the x axis at ``x_m``."""
+    yy, zz = np.meshgrid(np.arange(-3.0, 3.01, 0.2), np.arange(-0.1, 3.2, 0.2))
+    return PointObstacles(np.stack([np.full(yy.size, x_m), yy.ravel(), zz.ravel()], 1))
+
+
+def lag_excess(sol, lag_s: float, window: int) -> float:
+    """Largest breach [m] of a corridor half-space by r_j + τ (ṙ_{j-k} - ṙ_j), steps 1..N."""
+    x = sol.states
+    worst = -math.inf
+    for j in range(1, len(x)):
+        corr = sol.corridors[sol.step_corridor[j - 1]]
+        where = x[j, POS] + lag_s * (x[max(j - window, 0), VEL] - x[j, VEL])
+        worst = max(worst, float(np.max(corr.normals @ where - corr.offsets)))
+    return worst
+
+
+def test_tracking_lag_keeps_where_the_autopilot_will_be_in_the_corridor() -> None:
+    # Straight at a wall 3.1 m ahead; the path ends 0.6 m short of it. An autopilot that
+    # follows a velocity change τ late runs on τ Δv toward the wall while the vehicle brakes:
+    # with τ = 0.3 s every plan keeps that point in its corridor (it brakes earlier); the
+    # paper's constraint alone lets it run past the corridor's face.
+    path = WaypointPath(np.array([[0.0, 0.0, 1.2], [2.5, 0.0, 1.2]]))
+    wall = wall_ahead()
+    lagged = dataclasses.replace(RECKLESS, tracking_lag_s=0.3)
+    mpc, sols = fly(lagged, path, wall, 6.0)
+    k = mpc.lag_window_steps
+    assert k == 5
+    assert max(lag_excess(s, 0.3, k) for s in sols) <= 0.01
+    _, plain = fly(dataclasses.replace(RECKLESS, tracking_lag_s=0.0), path, wall, 6.0)
+    assert max(lag_excess(s, 0.3, k) for s in plain) > 0.05
+    for run in (sols, plain):  # both arrive
+        np.testing.assert_allclose(executed_positions(run, RECKLESS)[-1], [2.5, 0.0, 1.2],
+                                   atol=0.05)
+
+
 # --------------------------------------------------------------------------------------------
 # Failures
 # --------------------------------------------------------------------------------------------
