@@ -44,11 +44,7 @@ viewing distance, the one nearest the vehicle, so the vehicle flies toward the t
 it), and the goal voxel, whose mapping ends the attempt, is the target. Viewable partitions are
 considered only once every reachable partition is covered (Algorithm 1 as the paper has it
 comes first; what can only be seen is the tail of the mission), then count in the coverage
-criterion. A partition that holds reachable voxels but no reachable unexplored one (the top of
-a tall partition spanning the band and the space above it) is aimed at from a viewpoint too,
-instead of counting as a stalled attempt at once (two of which retired it, ceiling and all:
-measured on generated world 8, reckless, 3,827 of the 6,497 observable voxels left unseen were
-retired so); one attempt on a viewpoint that shows nothing new retires the partition (a second
+criterion; one attempt on a viewpoint that shows nothing new retires the partition (a second
 try from the same viewpoint would show the same). A partition with no viewpoint stays
 inaccessible. Without this, measured on generated worlds with ceilings of
 3.7-4 m (flight band up to 2.2 m): missions ended "covered" at 0.92-0.95 of the observable
@@ -494,16 +490,6 @@ class GoalSelector:
                 self.viewpoint_goals += 1
             else:
                 goal, goal_ijk, snapped = goal_in_partition(part, index, reachable, explored)
-                if self.view is not None and explored[tuple(goal_ijk)]:
-                    # Nothing unexplored in it within reach: what is left may still be seen.
-                    if stands is None:
-                        stands = _Stands(reachable, self.grid)
-                    seen = self._view_of(part, index, voxel_map, stands, position_m)
-                    if seen is not None:
-                        views[index] = seen
-                        goal = self.grid.origin + (seen[1] + 0.5) * self.grid.voxel_size_m
-                        goal_ijk = seen[0]
-                        self.viewpoint_goals += 1
             choice = GoalChoice(
                 goal_enu_m=goal,
                 goal_voxel=goal_ijk,
@@ -542,29 +528,15 @@ class GoalSelector:
         unexplored = ~(np.asarray(voxel_map.explored) | self.retired)
         occupied = np.asarray(voxel_map.occupied)
         for i in todo:
-            seen = self._view_of(part, int(i), voxel_map, stands, position_m,
-                                 unexplored, occupied)
-            if seen is not None:
-                out[int(i)] = seen
+            target = view_target(part, int(i), unexplored)
+            if target is None:
+                continue
+            cells, centres = stands.for_target(target)
+            viewpoint = find_viewpoint(self.view, target, cells, centres, occupied,
+                                       self.grid.origin, self.grid.voxel_size_m, position_m)
+            if viewpoint is not None:
+                out[int(i)] = (target, viewpoint)
         return out
-
-    def _view_of(self, part: Partition, index: int, voxel_map: VoxelMap, stands: _Stands,
-                 position_m: np.ndarray, unexplored: np.ndarray | None = None,
-                 occupied: np.ndarray | None = None
-                 ) -> tuple[np.ndarray, np.ndarray] | None:
-        """(target voxel, viewpoint voxel) of partition ``index``, or None."""
-        assert self.view is not None
-        if unexplored is None:
-            unexplored = ~(np.asarray(voxel_map.explored) | self.retired)
-        target = view_target(part, index, unexplored)
-        if target is None:
-            return None
-        cells, centres = stands.for_target(target)
-        viewpoint = find_viewpoint(self.view, target, cells, centres,
-                                   np.asarray(voxel_map.occupied) if occupied is None
-                                   else occupied, self.grid.origin, self.grid.voxel_size_m,
-                                   position_m)
-        return None if viewpoint is None else (target, viewpoint)
 
     def _end_attempt(self, voxel_map: VoxelMap) -> None:
         attempt = self._attempt

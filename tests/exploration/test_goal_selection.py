@@ -407,30 +407,3 @@ def test_reachable_partitions_come_before_viewable_ones() -> None:
     choice = selector.select(vm, np.array([1.0, 2.0, 1.0]), np.zeros(3), trav)
     assert choice is not None and not choice.viewpoint
     assert trav[tuple(choice.goal_voxel)] and choice.goal_voxel[0] >= 24
-
-
-def test_partition_reached_only_where_explored_is_aimed_at_from_a_viewpoint() -> None:
-    # Explored and reachable up to 2.5 m, unexplored above: the partitions over 2 m hold
-    # reachable voxels, all explored, so no goal in them gains anything within reach. Their
-    # unexplored rest is aimed at from a viewpoint, not counted a stalled attempt (two of
-    # which would retire it).
-    vm = VoxelMap(MapParams(voxel_size_m=VOXEL, bounds_min_m=(0, 0, 0), bounds_max_m=(8, 4, 4)))
-    ijk = np.argwhere(np.ones(vm.shape, dtype=bool))
-    vm.set_state(ijk[ijk[:, 2] < 10], FREE)
-    trav = np.zeros(vm.shape, dtype=bool)
-    trav[:, :, 2:10] = True
-    params = ExplorationParams(split_min_explored_voxels=1, min_half_edge_m=1.0)
-    selector = GoalSelector(params, vm.grid, TALL_CONE)
-    choice = selector.select(vm, np.array([1.0, 2.0, 1.0]), np.zeros(3), trav)
-    assert choice is not None and choice.viewpoint and selector.boxes_retired == 0
-    part = choice.partition
-    index = choice.partition_index
-    sl = tuple(slice(int(a), int(b)) for a, b in zip(part.lo[index], part.hi[index], strict=True))
-    assert trav[sl].any()  # the partition is within reach ...
-    assert not (trav[sl] & ~vm.explored[sl]).any()  # ... but only where it is explored
-    assert choice.goal_voxel[2] >= 10 and not vm.explored[tuple(choice.goal_voxel)]
-    # Without a view cone it is a stalled attempt at once, and the second one retires it.
-    plain = GoalSelector(params, vm.grid)
-    for _ in range(3):
-        plain.select(vm, np.array([1.0, 2.0, 1.0]), np.zeros(3), trav)
-    assert plain.boxes_retired > 0 and plain.retired[:, :, 10:].any()
