@@ -909,8 +909,7 @@ class GuidanceParams:
         check_nonnegative(f"{p}.initial_scan_rad", self.initial_scan_rad)
         check_nonnegative(f"{p}.planning_margin_m", self.planning_margin_m)
         _check_int(f"{p}.max_goal_retries", self.max_goal_retries, 1, MAX_ATTEMPTS)
-        if not 0.0 < self.view_fov_fraction <= 1.0:
-            _fail(f"{p}.view_fov_fraction", f"must be in (0, 1], got {self.view_fov_fraction!r}")
+        check_range(f"{p}.view_fov_fraction", self.view_fov_fraction, 0.0, 1.0, lo_open=True)
         for flag in ("unseen_above_band_is_obstacle", "stop_short_of_unseen", "view_goals"):
             if not isinstance(getattr(self, flag), bool):
                 _fail(f"{p}.{flag}", f"must be true or false, got {getattr(self, flag)!r}")

@@ -352,9 +352,7 @@ class _Stands:
     the best view is from the top or bottom of the band, and a column holds one of each)."""
 
     def __init__(self, reachable: np.ndarray, grid: VoxelGrid) -> None:
-        def centres(cells: np.ndarray) -> np.ndarray:
-            return grid.origin + (cells + 0.5) * grid.voxel_size_m
-
+        centres = grid.center_of
         self.all = np.argwhere(reachable)
         self.all_m = centres(self.all)
         cols = np.argwhere(reachable.any(axis=2))
@@ -485,7 +483,7 @@ class GoalSelector:
             index, i_prox, i_max, x, contained = chosen
             if index in views:
                 target, viewpoint = views[index]
-                goal = self.grid.origin + (viewpoint + 0.5) * self.grid.voxel_size_m
+                goal = self.grid.center_of(viewpoint)
                 goal_ijk, snapped = target, True
                 self.viewpoint_goals += 1
             else:
