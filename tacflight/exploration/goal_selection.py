@@ -3,11 +3,19 @@
 Given the leaves {P_i} of :func:`~tacflight.exploration.octree.partition`:
 
 1. The *sufficiently unexplored* partitions P̃ are those with n_unexplored / n ≥ 1 - μ1.
-2. A partition is *accessible* when the planner can reach one of its voxels: some voxel of it
-   lies in the connected component of the vehicle's voxel in the planner's graph (26-connected
-   traversable voxels, unexplored ones included, as LPA* searches them; the same connectivity
-   as :class:`~tacflight.planning.graph.VoxelGraph`). This is counted per partition in O(1)
-   from a summed-area table of the reachable voxels.
+2. A partition is *accessible* when the planner can reach one of its unexplored voxels: some
+   unexplored (and not retired, below) voxel of it lies in the connected component of the
+   vehicle's voxel in the planner's graph (26-connected traversable voxels, unexplored ones
+   included, as LPA* searches them; the same connectivity as
+   :class:`~tacflight.planning.graph.VoxelGraph`). This is counted per partition in O(1) from a
+   summed-area table of the reachable unexplored voxels. The paper says "reachable"; a
+   partition reached only where it is already explored offers no goal whose mapping shows
+   anything (the goal is detected when its voxel is mapped), and counting it accessible made
+   such partitions stalled attempts at once, retired whole, with the parts of them the map did
+   not yet connect: measured on a generated 17 x 18 m world (reckless), two such retirements
+   26 s into the mission gave up 35,000 voxels, and the mission ended at 0.91 of the
+   observable voxels. Such a partition waits, inaccessible, until the map connects the rest
+   of it, or is aimed at from a viewpoint (below).
 3. Among the accessible sufficiently unexplored partitions (inaccessible ones cannot be
    reached, so they are not aimed at):
 
@@ -25,41 +33,45 @@ Given the leaves {P_i} of :func:`~tacflight.exploration.octree.partition`:
    sufficiently unexplored one whose barycenter is nearest to x (ties: lower index).
 5. The goal point is that partition's barycenter, unless its voxel is not reachable or already
    explored (a barycenter inside a solid obstacle, or in a room corner seen from afar); then it
-   is the centre of the reachable unexplored voxel of the partition nearest the barycenter, or
-   failing that of the nearest reachable voxel.
+   is the centre of the reachable unexplored voxel of the partition nearest the barycenter
+   (which an accessible partition has).
 
 Coverage (Algorithm 1, line 2): the map is covered when no accessible partition has an explored
 ratio below μ1.
 
 Viewable partitions (addition, :class:`ViewCone`): the planner keeps the vehicle to a band of
 heights, so in a hall taller than the band the partitions along the ceiling hold no reachable
-voxel. They are still observable, from below and at a distance, by a forward camera whose
-vertical field of view reaches them. With a view cone, a sufficiently unexplored partition
-without a reachable voxel is accessible when a *viewpoint* exists: a reachable voxel from which
-its *target* (the unexplored, unretired voxel of the partition nearest its barycenter) lies
-inside the cone (elevation within the cone's slope, within its range, at least
-``min_horizontal_m`` away horizontally) with no occupied voxel of the map on the line of sight.
-The goal point is then the viewpoint (among those no more than ``ring_m`` beyond the nearest
-viewing distance, the one nearest the vehicle, so the vehicle flies toward the target and faces
-it), and the goal voxel, whose mapping ends the attempt, is the target. Viewable partitions are
-considered only once every reachable partition is covered (Algorithm 1 as the paper has it
+voxel, or reachable voxels only in the band, where they are explored. They are still
+observable, from below and at a distance, by a forward camera whose vertical field of view
+reaches them. With a view cone, a sufficiently unexplored partition that is not accessible is
+accessible when a *viewpoint* exists: a reachable voxel from which its *target* (the
+unexplored, unretired voxel of the partition nearest its barycenter) lies inside the cone
+(elevation within the cone's slope, within its range, at least ``min_horizontal_m`` away
+horizontally) with no occupied voxel of the map on the line of sight. The goal point is then
+the viewpoint (among those no more than ``ring_m`` beyond the nearest viewing distance, the
+one nearest the vehicle, so the vehicle flies toward the target), and the goal voxel, whose
+mapping ends the attempt, is the target (:class:`~tacflight.guidance.Guidance` turns the
+vehicle to face it if it arrives with the target still unmapped). Viewable partitions are
+considered only once every accessible partition is covered (Algorithm 1 as the paper has it
 comes first; what can only be seen is the tail of the mission), then count in the coverage
 criterion; one attempt on a viewpoint that shows nothing new retires the partition (a second
 try from the same viewpoint would show the same). A partition with no viewpoint stays
-inaccessible. Without this, measured on generated worlds with ceilings of
-3.7-4 m (flight band up to 2.2 m): missions ended "covered" at 0.92-0.95 of the observable
-voxels, the rest along the ceiling, in partitions no reachable voxel touched.
+inaccessible. Without this, measured on generated worlds with ceilings of 3.7-4 m (flight
+band up to 2.2 m): missions ended "covered" at 0.92-0.95 of the observable voxels, the rest
+along the ceiling, in partitions no reachable voxel touched.
 
-Termination with unobservable volumes (:class:`GoalSelector`): the interior of a solid obstacle
-is never seen, so a partition straddling one may never reach μ1. Each goal is an *attempt* on
-its partition; an attempt ends when a new goal is selected (the goal voxel was mapped, the goal
-became unreachable, or the caller gave up on it). An attempt that added fewer than
-``min_progress_voxels`` explored voxels to its partition is *stalled* (a goal whose voxel is
-already explored when chosen is a stalled attempt at once). After ``max_stalled_attempts``
-stalled attempts on the same box, its unexplored voxels are *retired*: counted as explored by
-Algorithms 1 and 2 from then on. Each retirement removes at least one unexplored voxel from
-play and each non-stalled attempt explores at least one voxel, so the number of goals is finite
-and the loop terminates.
+Termination with unobservable volumes (:class:`GoalSelector`): a reachable voxel may never be
+mapped (seen only at grazing angles, or behind what the camera cannot resolve), so a
+partition may never reach μ1. Each goal is an *attempt* on its partition; an attempt ends when
+a new goal is selected (the goal voxel was mapped, the goal became unreachable, or the caller
+gave up on it). An attempt that added fewer than ``min_progress_voxels`` explored voxels to its
+partition is *stalled*. After ``max_stalled_attempts`` stalled attempts on the same box, its
+reachable unexplored voxels (what the attempts aimed at) are *retired*: counted as explored by
+Algorithms 1 and 2 from then on; the rest of the box (above the band, or not yet connected by
+the map) stays in play. A stalled viewpoint attempt retires the box's unexplored voxels, none of
+which is reachable. Each retirement removes at least one unexplored voxel from play (the goal
+voxel) and each non-stalled attempt explores at least one voxel, so the number of goals is
+finite and the loop terminates.
 """
 
 from __future__ import annotations
@@ -344,6 +356,7 @@ class _Attempt:
     key: tuple[int, ...]
     explored_at_start: int
     max_stalls: int  # stalled attempts after which the box is retired
+    reachable: np.ndarray | None  # the reachable voxels when chosen; None: retire the whole box
 
 
 class _Stands:
@@ -459,59 +472,51 @@ class GoalSelector:
         start = self.grid.index_of(np.asarray(position_m, dtype=float).reshape(1, 3))[0]
         start = np.clip(start, 0, np.asarray(self.grid.shape) - 1)
         reachable = reachable_mask(traversable, start)
-        reach_table = _summed(reachable)
-        # Each pass either returns a goal or retires/strikes a box: bounded by the boxes.
-        stands: _Stands | None = None
-        for _ in range(10_000):
-            part = self.partition(voxel_map)
-            accessible = _box_sum(reach_table, part.lo, part.hi) > 0
-            views: dict[int, tuple[np.ndarray, np.ndarray]] = {}
-            if self.view is not None and is_covered(part, accessible, self.params):
-                # What the planner can reach is covered: now what can only be seen.
-                if stands is None:
-                    stands = _Stands(reachable, self.grid)
-                views = self._viewable(part, accessible, voxel_map, stands, position_m)
-                for i in views:
-                    accessible[i] = True
-            if is_covered(part, accessible, self.params):
-                self.current = None
-                return None
+        done = explored | self.retired
+        part = self.partition(voxel_map)
+        accessible = box_sums(reachable & ~done, part.lo, part.hi) > 0
+        views: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        if self.view is not None and is_covered(part, accessible, self.params):
+            # What the planner can reach is covered: now what can only be seen.
+            views = self._viewable(part, accessible, voxel_map, _Stands(reachable, self.grid),
+                                   position_m)
+            for i in views:
+                accessible[i] = True
+        chosen = None
+        if not is_covered(part, accessible, self.params):
             chosen = choose_partition(part, accessible, self.params, position_m, direction)
-            if chosen is None:
-                self.current = None
-                return None
-            index, i_prox, i_max, x, contained = chosen
-            if index in views:
-                target, viewpoint = views[index]
-                goal = self.grid.center_of(viewpoint)
-                goal_ijk, snapped = target, True
-                self.viewpoint_goals += 1
-            else:
-                goal, goal_ijk, snapped = goal_in_partition(part, index, reachable, explored)
-            choice = GoalChoice(
-                goal_enu_m=goal,
-                goal_voxel=goal_ijk,
-                partition_index=index,
-                box_lo=part.lo[index].copy(),
-                box_hi=part.hi[index].copy(),
-                proximal_index=i_prox,
-                max_index=i_max,
-                blend_point_m=x,
-                contained=contained,
-                snapped=snapped,
-                partition=part,
-                viewpoint=index in views,
-            )
-            self.goals_selected += 1
-            _, explored_now, _ = voxel_map.box_counts(choice.box_lo, choice.box_hi)
-            self._attempt = _Attempt(choice, _key(choice), int(explored_now),
-                                     1 if choice.viewpoint else self.params.max_stalled_attempts)
-            self.current = choice
-            if not explored[tuple(goal_ijk)]:
-                return choice
-            # Nothing left to see by going there: a stalled attempt straight away.
-            self._end_attempt(voxel_map)
-        raise RuntimeError("goal selection did not settle")  # pragma: no cover
+        if chosen is None:
+            self.current = None
+            return None
+        index, i_prox, i_max, x, contained = chosen
+        if index in views:
+            target, viewpoint = views[index]
+            goal = self.grid.center_of(viewpoint)
+            goal_ijk, snapped = target, True
+            self.viewpoint_goals += 1
+        else:
+            goal, goal_ijk, snapped = goal_in_partition(part, index, reachable, done)
+        choice = GoalChoice(
+            goal_enu_m=goal,
+            goal_voxel=goal_ijk,
+            partition_index=index,
+            box_lo=part.lo[index].copy(),
+            box_hi=part.hi[index].copy(),
+            proximal_index=i_prox,
+            max_index=i_max,
+            blend_point_m=x,
+            contained=contained,
+            snapped=snapped,
+            partition=part,
+            viewpoint=index in views,
+        )
+        self.goals_selected += 1
+        _, explored_now, _ = voxel_map.box_counts(choice.box_lo, choice.box_hi)
+        self._attempt = _Attempt(choice, _key(choice), int(explored_now),
+                                 1 if choice.viewpoint else self.params.max_stalled_attempts,
+                                 None if choice.viewpoint else reachable)
+        self.current = choice
+        return choice
 
     def _viewable(self, part: Partition, reached: np.ndarray, voxel_map: VoxelMap,
                   stands: _Stands, position_m: np.ndarray
@@ -551,8 +556,13 @@ class GoalSelector:
         self.stalls[attempt.key] = stalls
         if stalls >= attempt.max_stalls:
             sl = tuple(slice(int(a), int(b)) for a, b in zip(lo, hi, strict=True))
-            explored = np.asarray(voxel_map.explored)
-            self.retired[sl] |= ~explored[sl]
+            give_up = ~np.asarray(voxel_map.explored)[sl]
+            if attempt.reachable is not None:  # what is out of reach stays in play
+                goal = tuple(attempt.choice.goal_voxel - lo)
+                unmapped = bool(give_up[goal])
+                give_up &= attempt.reachable[sl]
+                give_up[goal] = unmapped
+            self.retired[sl] |= give_up
             self.boxes_retired += 1
             self.stalls.pop(attempt.key, None)
 

@@ -217,9 +217,10 @@ def test_walled_off_volume_is_inaccessible_and_does_not_block_coverage() -> None
     assert selector.select(vm, np.array([0.6, 0.6, 0.6]), np.zeros(3), trav) is None
 
 
-def test_unobservable_interior_is_retired_and_the_loop_terminates() -> None:
+def test_unobservable_interior_is_not_accessible_and_nothing_is_retired() -> None:
     # Everything explored but a solid block whose surface is in O and whose inside was never
-    # seen: the partitions over it can never reach μ1. The selector retires them.
+    # seen: the partitions over it can never reach μ1, but no reachable voxel of them is
+    # unexplored, so they are not accessible and the map is covered, without a goal.
     vm = VoxelMap(MapParams(voxel_size_m=VOXEL, bounds_min_m=(0, 0, 0), bounds_max_m=(4, 4, 4)))
     state = np.full(vm.shape, FREE)
     state[2:14, 2:14, 2:14] = OCCUPIED
@@ -231,11 +232,36 @@ def test_unobservable_interior_is_retired_and_the_loop_terminates() -> None:
     trav = traversable(vm.distance_grid(), PlanningParams(), VOXEL)
     position = np.array([0.5, 0.5, 0.5])
     assert selector.partition(vm).explored_ratio.min() < 0.97
-    results = [selector.select(vm, position, np.zeros(3), trav) for _ in range(50)]
-    assert results[-1] is None
-    assert selector.boxes_retired > 0
-    assert selector.retired[3:13, 3:13, 3:13].any()
-    assert not selector.retired[~(state == 0)].any()
+    assert selector.select(vm, position, np.zeros(3), trav) is None
+    assert selector.goals_selected == 0 and not selector.retired.any()
+
+
+def test_retirement_spares_what_is_out_of_reach() -> None:
+    # A room explored but for a pocket within reach that is never mapped (the goal stalls)
+    # and the space above the band (unexplored, out of reach). Retiring the partition gives
+    # up the pocket only; the space above stays in play.
+    vm = VoxelMap(MapParams(voxel_size_m=VOXEL, bounds_min_m=(0, 0, 0), bounds_max_m=(4, 4, 4)))
+    state = np.full(vm.shape, FREE)
+    state[:, :, 10:] = 0  # above the band: unexplored
+    state[5:8, 5:8, 4:7] = 0  # a pocket in the band that the map never fills in
+    vm.set_state(np.argwhere(state == FREE), FREE)
+    trav = np.zeros(vm.shape, dtype=bool)
+    trav[:, :, 2:10] = True
+    params = ExplorationParams(split_min_explored_voxels=1, min_half_edge_m=2.0,
+                               max_stalled_attempts=2)
+    selector = GoalSelector(params, vm.grid)
+    position = np.array([0.5, 0.5, 1.0])
+    first = selector.select(vm, position, np.zeros(3), trav)
+    assert first is not None and 5 <= first.goal_voxel[0] < 8 and 4 <= first.goal_voxel[2] < 7
+    assert selector.select(vm, position, np.zeros(3), trav) is not None
+    assert selector.select(vm, position, np.zeros(3), trav) is None  # retired: covered
+    assert selector.boxes_retired == 1
+    assert selector.retired[5:8, 5:8, 4:7].all()
+    assert not selector.retired[:, :, 10:].any()
+    # The partitions holding the space above are still sufficiently unexplored.
+    part = selector.partition(vm)
+    above = part.hi[:, 2] > 10
+    assert above.any() and sufficiently_unexplored(part, params)[above].all()
 
 
 def test_goal_that_never_gets_mapped_is_retired() -> None:
