@@ -132,6 +132,8 @@ class GuidanceCounters:
     """MPC solves cut short because the path ahead lay outside the camera's view."""
     look_arounds: int = 0
     """Turns on the spot after standing held short of unseen space."""
+    view_turns: int = 0
+    """Turns on the spot at a viewpoint goal to face its target, still unmapped on arrival."""
     creeps: int = 0
     """Paths crept along into unseen space (held again after a look-around)."""
     mpc_kept_last: int = 0
@@ -200,6 +202,8 @@ class Guidance:
         self._near_path: np.ndarray | None = None
         self._goal_t0 = 0.0
         self._goal_voxel: np.ndarray | None = None
+        self._goal_view = False  # the goal is a viewpoint; _goal_voxel its target
+        self._faced = False  # ... and the vehicle has turned to face the target there
         self._pred: np.ndarray | None = None  # the last solution's state at the next tick
         self._pred_t = -math.inf  # ... whose time this is
         self._setpoints: list[Setpoint] = []
@@ -431,6 +435,7 @@ class Guidance:
         self._clear_path()
         self.goal_enu_m = None
         self._goal_voxel = None
+        self._goal_view = False
         self._replan_now = True
         self._mpc_t0, self._mpc_n = t, 0
         self._pred = None
@@ -526,6 +531,9 @@ class Guidance:
             self.counters.goal_timeouts += 1
             need_goal = True
         if not need_goal and self._path_done(t, pos):
+            if self._goal_view and not self._faced:
+                self._face_target(t, pos)
+                return
             need_goal = True
         for _ in range(gp.max_goal_retries):
             if need_goal:
@@ -540,6 +548,8 @@ class Guidance:
                 self.counters.goals += 1
                 self.goal_enu_m = np.asarray(choice.goal_enu_m, dtype=float).copy()
                 self._goal_voxel = np.asarray(choice.goal_voxel).copy()
+                self._goal_view = bool(getattr(choice, "viewpoint", False))
+                self._faced = False
                 self._goal_t0 = t
                 self._clear_path()
                 need_goal = False
@@ -640,26 +650,44 @@ class Guidance:
             self.counters.creeps += 1
             self._creep = (t, self._follower.progress_at(t))
 
+    def _face_target(self, t: float, pos: np.ndarray) -> None:
+        """At a viewpoint goal with its target still unmapped: turn on the spot to face the
+        target (the path ends there heading along its last leg, which need not point at it)."""
+        assert self._goal_voxel is not None
+        self._faced = True
+        self.counters.view_turns += 1
+        d = self.map.grid.center_of(self._goal_voxel.reshape(1, 3))[0] - pos
+        self._look = {"t0": t, "face": math.atan2(d[1], d[0])}
+
     def _look_step(self, t: float, state: VehicleState) -> Setpoint:
         """One step of a look-around: turn ``guidance.initial_scan_rad`` (at least a full
         turn) on the spot at the scan rate, then go on along the path (replanned if what was
-        seen blocks it)."""
+        seen blocks it). A look that faces a viewpoint's target (:meth:`_face_target`) turns
+        the short way until the target is mapped, or the turn has swept the camera's
+        horizontal field of view across it."""
         gp = self.params
         look = self._look
+        face = look.get("face")
         if "yaw0" not in look:
             yaw0 = state.euler_rad()[2]
             look["yaw0"] = yaw0
             look["sign"] = 1.0
             self._hold_pos = np.asarray(state.position_enu_m, dtype=float).copy()
             point = self._unseen_point
-            if point is not None:  # turn the short way toward what it waits to see
+            if face is not None:
+                off = (face - yaw0 + math.pi) % (2.0 * math.pi) - math.pi
+                look["sign"] = -1.0 if off < 0.0 else 1.0
+                look["limit"] = abs(off) + math.radians(self.config.camera.hfov_deg) / 2.0
+            elif point is not None:  # turn the short way toward what it waits to see
                 d = np.asarray(point, dtype=float) - self._hold_pos
                 off = (math.atan2(d[1], d[0]) - yaw0 + math.pi) % (2.0 * math.pi) - math.pi
                 look["sign"] = -1.0 if off < 0.0 else 1.0
             self._setpoints = []
             self._pred = None
         turned = gp.scan_yaw_rate_rad_s * (t - look["t0"])
-        if t >= look.get("next_check", -math.inf):  # the way ahead opened: stop turning
+        if face is not None:
+            opened = self.goals.goal_detected(self.map) or turned >= look["limit"]
+        elif t >= look.get("next_check", -math.inf):  # the way ahead opened: stop turning
             look["next_check"] = t + self._period
             if self._follower is not None and self.path is not None:
                 self._refresh_snapshot()

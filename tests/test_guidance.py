@@ -418,3 +418,62 @@ def test_the_space_the_vehicle_occupies_is_marked_free() -> None:
     assert near.max() <= g.config.planning.vehicle_radius_m + 1e-9
     assert len(centres) == len(g._footprint)
     assert g.map.state[tuple((ijk + np.array([1, 0, 0]))[0])] == OCCUPIED
+
+
+class _ViewpointGoal:
+    """One viewpoint goal (the point to fly to, the target to see from there), then None."""
+
+    def __init__(self, goal: np.ndarray, target: np.ndarray, viewpoint: bool) -> None:
+        self.goal, self.target, self.viewpoint = goal, target, viewpoint
+        self.calls = 0
+
+    def select(self, voxel_map, position_m, direction, traversable):
+        self.calls += 1
+        if self.calls > 1:
+            return None
+        outer = self
+
+        class _Choice:
+            goal_enu_m = outer.goal
+            goal_voxel = voxel_map.grid.index_of(outer.target.reshape(1, 3))[0]
+            viewpoint = outer.viewpoint
+
+        return _Choice()
+
+    def goal_detected(self, voxel_map) -> bool:
+        return False
+
+
+@pytest.mark.parametrize("viewpoint", [True, False])
+def test_at_a_viewpoint_the_vehicle_turns_to_face_the_target(viewpoint: bool) -> None:
+    # Flying east to a viewpoint whose target lies due north (90 deg left of the arrival
+    # heading): arrived, the vehicle turns left on the spot until the camera's horizontal
+    # field of view has swept across the target (90 deg + half the hfov), once, and then
+    # asks for the next goal. A goal that is not a viewpoint gets no such turn.
+    goal, target = np.array([3.5, 1.5, 1.2]), np.array([3.5, 3.9, 1.2])
+    g = _guidance(goal_source=_ViewpointGoal(goal, target, viewpoint))
+    _see_free(g, x_max=6.0)
+    t = _fly_to_explore(g)
+    pos, vel, yaw = HOME.copy(), np.zeros(3), 0.0
+    yaws, near = [], []
+    while g.goals.calls < 2 and t < 60.0:
+        sp = g.step(t, _state(t, pos, vel, yaw))
+        pos = np.asarray(sp.position_enu_m, dtype=float).copy()
+        vel = np.asarray(sp.vel_enu_m_s, dtype=float).copy()
+        yaw = float(sp.yaw_rad)
+        yaws.append(yaw)
+        near.append(float(np.linalg.norm(pos - goal)) < 0.5)
+        t += 0.02
+    assert g.goals.calls == 2  # the next goal was asked for
+    yaws_a, near_a = np.unwrap(np.array(yaws)), np.array(near)
+    if not viewpoint:
+        assert g.counters.view_turns == 0
+        assert abs(yaws_a[-1] - yaws_a[np.argmax(near_a)]) < math.radians(20)
+        return
+    assert g.counters.view_turns == 1
+    arrived = int(np.argmax(near_a))
+    turn = yaws_a[-1] - yaws_a[arrived]
+    want = math.pi / 2 + math.radians(g.config.camera.hfov_deg) / 2
+    assert turn == pytest.approx(want, abs=math.radians(15))
+    # It turned at the viewpoint, not on the way.
+    assert np.abs(np.diff(yaws_a[:arrived])).max() < math.radians(5)
