@@ -476,6 +476,7 @@ class FlightDaemon:
         guidance = await self._worker.submit(self._new_guidance,
                                              np.asarray(ckpt.mission.home_enu_m, float))
         lo, hi = guidance.map.params.bounds_min_m, guidance.map.params.bounds_max_m
+        assert lo is not None and hi is not None  # a VoxelMap is built with both
         if (ckpt.state.shape != guidance.map.shape
                 or not np.allclose(ckpt.bounds_min_m, lo) or not np.allclose(ckpt.bounds_max_m, hi)
                 or abs(ckpt.voxel_size_m - guidance.map.voxel_size_m) > 1e-9):
