@@ -531,7 +531,8 @@ class Guidance:
             self.counters.goal_timeouts += 1
             need_goal = True
         if not need_goal and self._path_done(t, pos):
-            if self._goal_view and not self._faced:
+            if self._goal_view and not self._faced and self._follower is not None:
+                # Arrived (not a path dropped on the way, at speed: that is a new goal).
                 self._face_target(t, pos)
                 return
             need_goal = True

@@ -477,3 +477,25 @@ def test_at_a_viewpoint_the_vehicle_turns_to_face_the_target(viewpoint: bool) ->
     assert turn == pytest.approx(want, abs=math.radians(15))
     # It turned at the viewpoint, not on the way.
     assert np.abs(np.diff(yaws_a[:arrived])).max() < math.radians(5)
+
+
+def test_a_viewpoint_path_dropped_on_the_way_gets_no_turn_at_speed() -> None:
+    # The path to a viewpoint dropped mid-flight (three infeasible MPC solves in a row clear
+    # it): that is no arrival. A turn on the spot there would hold the vehicle where it is,
+    # at speed (it overshot into a wall so on a generated world); it asks for a new goal.
+    goal, target = np.array([5.5, 1.5, 1.2]), np.array([5.5, 3.9, 1.2])
+    g = _guidance(goal_source=_ViewpointGoal(goal, target, True))
+    _see_free(g, x_max=6.0)
+    t = _fly_to_explore(g)
+    pos, vel = HOME.copy(), np.zeros(3)
+    while float(np.linalg.norm(vel)) < 0.8 and t < 30.0:
+        sp = g.step(t, _state(t, pos, vel))
+        pos = np.asarray(sp.position_enu_m, dtype=float).copy()
+        vel = np.asarray(sp.vel_enu_m_s, dtype=float).copy()
+        t += 0.02
+    assert float(np.linalg.norm(vel)) >= 0.8 and g.goals.calls == 1
+    g._clear_path()
+    g._replan_now = True
+    g.step(t, _state(t, pos, vel))
+    assert g.counters.view_turns == 0 and not g._look
+    assert g.goals.calls == 2
