@@ -185,8 +185,20 @@ def run_mission(
         "realtime_factor": t_end / wall if wall > 0 else math.inf,
         "terminated": terminated,
         "counters": guidance.counters.as_dict(),
+        "goal_selection": _goal_figures(guidance.goals),
     })
     return MissionResult(figures, track, guidance, phases)
+
+
+def _goal_figures(goals: Any) -> dict[str, int]:
+    """What the goal source did: goals chosen, viewpoint goals among them, boxes retired and
+    the voxels given up (those a source has)."""
+    out = {name: int(getattr(goals, name)) for name in
+           ("goals_selected", "viewpoint_goals", "boxes_retired") if hasattr(goals, name)}
+    retired = getattr(goals, "retired", None)
+    if retired is not None:
+        out["retired_voxels"] = int(np.count_nonzero(retired))
+    return out
 
 
 WALL_KEYS = ("wall_s", "realtime_factor")

@@ -61,6 +61,7 @@ def test_a_ceiling_above_the_flight_band_is_covered_from_viewpoints() -> None:
     assert f["terminated"] == "covered" and f["collisions"] == 0 and f["landed"]
     assert f["coverage"] >= 0.97
     assert with_views.guidance.goals.viewpoint_goals > 0
+    assert f["goal_selection"]["viewpoint_goals"] == with_views.guidance.goals.viewpoint_goals
     # Algorithm 1 alone leaves the partitions along the ceiling out: it stops short of 0.97.
     no_views = dataclasses.replace(cfg, guidance=dataclasses.replace(cfg.guidance,
                                                                      view_goals=False))
