@@ -65,13 +65,20 @@ mapped (seen only at grazing angles, or behind what the camera cannot resolve), 
 partition may never reach μ1. Each goal is an *attempt* on its partition; an attempt ends when
 a new goal is selected (the goal voxel was mapped, the goal became unreachable, or the caller
 gave up on it). An attempt that added fewer than ``min_progress_voxels`` explored voxels to its
-partition is *stalled*. After ``max_stalled_attempts`` stalled attempts on the same box, its
+partition is *stalled* if the vehicle reached the goal point (within ``ARRIVED_M``), and
+*missed* if not: the path was dropped on the way (the MPC infeasible three times in a row, the
+goal found unreachable or timed out), which says nothing about what can be seen from there.
+Measured on generated world 8 (reckless): 21 of 29 viewpoint attempts that gained nothing ended
+3-19 m from their viewpoint, eleven of them in a row within 3 s while the MPC could not start
+from where the vehicle hovered, and each retired its partition. A box is retired after
+``MAX_MISSED_ATTEMPTS`` misses. After ``max_stalled_attempts`` stalled attempts on the same box, its
 reachable unexplored voxels (what the attempts aimed at) are *retired*: counted as explored by
 Algorithms 1 and 2 from then on; the rest of the box (above the band, or not yet connected by
 the map) stays in play. A stalled viewpoint attempt retires the box's unexplored voxels, none of
 which is reachable. Each retirement removes at least one unexplored voxel from play (the goal
-voxel) and each non-stalled attempt explores at least one voxel, so the number of goals is
-finite and the loop terminates.
+voxel), each attempt that gained explores at least one voxel, and the stalls and misses on a
+box are bounded before its retirement, so the number of goals is finite and the loop
+terminates.
 """
 
 from __future__ import annotations
@@ -94,6 +101,12 @@ if TYPE_CHECKING:
     from tacflight.mapping import VoxelMap
 
 _FULL_26 = np.ones((3, 3, 3), dtype=bool)
+
+ARRIVED_M = 1.0
+"""An attempt that ends with the vehicle farther than this [m] from its goal point is a
+*miss*, not a stall (module docstring)."""
+MAX_MISSED_ATTEMPTS = 4
+"""Missed attempts on a box after which it is retired as a stalled one would be."""
 
 
 @dataclass(frozen=True)
@@ -412,6 +425,8 @@ class GoalSelector:
         """Voxels given up as unobservable (counted as explored by Algorithms 1 and 2)."""
         self.stalls: dict[tuple[int, ...], int] = {}
         """Stalled attempts per box (lo + hi as a tuple)."""
+        self.misses: dict[tuple[int, ...], int] = {}
+        """Missed attempts per box (ended with nothing gained, the goal point not reached)."""
         self.current: GoalChoice | None = None
         self.goals_selected = 0
         self.boxes_retired = 0
@@ -468,7 +483,7 @@ class GoalSelector:
         "accessible" means exactly "the planner can reach it".
         """
         explored = np.asarray(voxel_map.explored)
-        self._end_attempt(voxel_map)
+        self._end_attempt(voxel_map, position_m)
         start = self.grid.index_of(np.asarray(position_m, dtype=float).reshape(1, 3))[0]
         start = np.clip(start, 0, np.asarray(self.grid.shape) - 1)
         reachable = reachable_mask(traversable, start)
@@ -541,7 +556,7 @@ class GoalSelector:
                 out[int(i)] = (target, viewpoint)
         return out
 
-    def _end_attempt(self, voxel_map: VoxelMap) -> None:
+    def _end_attempt(self, voxel_map: VoxelMap, position_m: np.ndarray) -> None:
         attempt = self._attempt
         self._attempt = None
         if attempt is None:
@@ -551,9 +566,20 @@ class GoalSelector:
         gained = int(explored_now) - attempt.explored_at_start
         if gained >= self.params.min_progress_voxels:
             self.stalls.pop(attempt.key, None)
+            self.misses.pop(attempt.key, None)
             return
-        stalls = self.stalls.get(attempt.key, 0) + 1
-        self.stalls[attempt.key] = stalls
+        away = float(np.linalg.norm(np.asarray(position_m, dtype=float)
+                                    - attempt.choice.goal_enu_m))
+        if away > ARRIVED_M:  # a miss: the goal was not reached, so not tried
+            misses = self.misses.get(attempt.key, 0) + 1
+            self.misses[attempt.key] = misses
+            if misses < MAX_MISSED_ATTEMPTS:
+                return
+            self.misses.pop(attempt.key, None)
+            stalls = attempt.max_stalls
+        else:
+            stalls = self.stalls.get(attempt.key, 0) + 1
+            self.stalls[attempt.key] = stalls
         if stalls >= attempt.max_stalls:
             sl = tuple(slice(int(a), int(b)) for a, b in zip(lo, hi, strict=True))
             give_up = ~np.asarray(voxel_map.explored)[sl]

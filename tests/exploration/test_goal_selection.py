@@ -17,7 +17,12 @@ from tacflight.exploration import (
     reachable_mask,
     sufficiently_unexplored,
 )
-from tacflight.exploration.goal_selection import blend_point, line_of_sight
+from tacflight.exploration.goal_selection import (
+    ARRIVED_M,
+    MAX_MISSED_ATTEMPTS,
+    blend_point,
+    line_of_sight,
+)
 from tacflight.mapping import FREE, OCCUPIED, VoxelMap
 from tacflight.params import ExplorationParams, MapParams, PlanningParams
 from tacflight.planning import traversable
@@ -250,11 +255,12 @@ def test_retirement_spares_what_is_out_of_reach() -> None:
     params = ExplorationParams(split_min_explored_voxels=1, min_half_edge_m=2.0,
                                max_stalled_attempts=2)
     selector = GoalSelector(params, vm.grid)
-    position = np.array([0.5, 0.5, 1.0])
-    first = selector.select(vm, position, np.zeros(3), trav)
+    first = selector.select(vm, np.array([0.5, 0.5, 1.0]), np.zeros(3), trav)
     assert first is not None and 5 <= first.goal_voxel[0] < 8 and 4 <= first.goal_voxel[2] < 7
-    assert selector.select(vm, position, np.zeros(3), trav) is not None
-    assert selector.select(vm, position, np.zeros(3), trav) is None  # retired: covered
+    # The vehicle gets to the goal point each time, and the pocket stays unmapped.
+    second = selector.select(vm, first.goal_enu_m, np.zeros(3), trav)
+    assert second is not None
+    assert selector.select(vm, second.goal_enu_m, np.zeros(3), trav) is None  # retired: covered
     assert selector.boxes_retired == 1
     assert selector.retired[5:8, 5:8, 4:7].all()
     assert not selector.retired[:, :, 10:].any()
@@ -271,18 +277,38 @@ def test_goal_that_never_gets_mapped_is_retired() -> None:
     params = ExplorationParams(proximity_weight=0.0, max_stalled_attempts=2, **OCTANT_PARAMS)
     selector = GoalSelector(params, vm.grid)
     trav = np.ones(vm.shape, dtype=bool)
+    # The vehicle reaches each goal point before the next call (a stall, not a miss).
     first = selector.select(vm, np.ones(3), np.zeros(3), trav)
-    second = selector.select(vm, np.ones(3), np.zeros(3), trav)
+    second = selector.select(vm, first.goal_enu_m, np.zeros(3), trav)
     np.testing.assert_array_equal(first.box_lo, second.box_lo)
-    third = selector.select(vm, np.ones(3), np.zeros(3), trav)
+    third = selector.select(vm, second.goal_enu_m, np.zeros(3), trav)
     assert selector.boxes_retired == 1
     assert not np.array_equal(third.box_lo, first.box_lo)
     # Progress resets the count: explore voxels of the goal's partition between calls.
     lo, hi = third.box_lo, third.box_hi
     vm.set_state(np.array([lo, hi - 1]), FREE)
-    fourth = selector.select(vm, np.ones(3), np.zeros(3), trav)
+    fourth = selector.select(vm, third.goal_enu_m, np.zeros(3), trav)
     assert selector.boxes_retired == 1
     assert fourth is not None
+
+
+def test_a_goal_never_reached_is_a_miss_and_retires_only_after_several() -> None:
+    # The same goal, ended each time with the vehicle still where it started, 2 m away (the
+    # path dropped on the way): misses, not stalls. The box is retired only after
+    # MAX_MISSED_ATTEMPTS of them, where two stalls would have retired it.
+    vm, _ = octant_map()
+    params = ExplorationParams(proximity_weight=0.0, max_stalled_attempts=2, **OCTANT_PARAMS)
+    selector = GoalSelector(params, vm.grid)
+    trav = np.ones(vm.shape, dtype=bool)
+    start = np.ones(3)
+    first = selector.select(vm, start, np.zeros(3), trav)
+    assert np.linalg.norm(first.goal_enu_m - start) > ARRIVED_M
+    for _ in range(MAX_MISSED_ATTEMPTS - 1):
+        again = selector.select(vm, start, np.zeros(3), trav)
+        np.testing.assert_array_equal(again.box_lo, first.box_lo)
+    assert selector.boxes_retired == 0
+    last = selector.select(vm, start, np.zeros(3), trav)
+    assert selector.boxes_retired == 1 and not np.array_equal(last.box_lo, first.box_lo)
 
 
 @pytest.mark.parametrize(
