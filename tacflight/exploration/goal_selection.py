@@ -317,13 +317,17 @@ def find_viewpoint(
     origin_m: np.ndarray,
     voxel_m: float,
     position_m: np.ndarray,
-    max_checks: int = 24,
+    max_checks: int = 48,
 ) -> np.ndarray | None:
     """A viewpoint voxel (3,) of ``target_ijk`` (module docstring), or None.
 
     ``reachable_ijk``/``reachable_m``: (K, 3) the reachable voxels and their centres [m].
     ``occupied``: the map's occupied voxels. ``position_m``: (3,) the vehicle [m]. At most
-    ``max_checks`` candidates, nearest the vehicle first, are tested for line of sight.
+    ``max_checks`` candidates are tested for line of sight: the half nearest the vehicle
+    first, then the rest spread evenly over the others by distance, so that a wall on the
+    vehicle's side of the target does not hide the viewpoints on the other sides (nearest
+    only, measured on generated world 8: the ceiling partitions past a wall had no viewpoint
+    and the mission ended "covered" at 0.935).
     """
     target_m = np.asarray(origin_m) + (np.asarray(target_ijk) + 0.5) * voxel_m
     d = target_m - reachable_m
@@ -339,7 +343,12 @@ def find_viewpoint(
     if ring.any():
         idx = idx[ring]
     dist = np.linalg.norm(reachable_m[idx] - np.asarray(position_m, dtype=float), axis=1)
-    for k in idx[np.argsort(dist, kind="stable")[:max_checks]]:
+    order = idx[np.argsort(dist, kind="stable")]
+    if order.size > max_checks:  # the nearest half, then the rest spread over all of them
+        near = max_checks // 2
+        spread = np.linspace(near, order.size - 1, max_checks - near).round().astype(np.int64)
+        order = np.concatenate([order[:near], order[np.unique(spread)]])
+    for k in order:
         if line_of_sight(occupied, reachable_ijk[k], target_ijk):
             return reachable_ijk[k].copy()
     return None
