@@ -582,24 +582,29 @@ class GoalSelector:
         if away > ARRIVED_M:  # a miss: the goal was not reached, so not tried
             misses = self.misses.get(attempt.key, 0) + 1
             self.misses[attempt.key] = misses
-            if misses < MAX_MISSED_ATTEMPTS:
-                return
-            self.misses.pop(attempt.key, None)
-            stalls = attempt.max_stalls
-        else:
-            stalls = self.stalls.get(attempt.key, 0) + 1
-            self.stalls[attempt.key] = stalls
+            if misses >= MAX_MISSED_ATTEMPTS:
+                self._retire(attempt, voxel_map)
+            return
+        stalls = self.stalls.get(attempt.key, 0) + 1
+        self.stalls[attempt.key] = stalls
         if stalls >= attempt.max_stalls:
-            sl = tuple(slice(int(a), int(b)) for a, b in zip(lo, hi, strict=True))
-            give_up = ~np.asarray(voxel_map.explored)[sl]
-            if attempt.reachable is not None:  # what is out of reach stays in play
-                goal = tuple(attempt.choice.goal_voxel - lo)
-                unmapped = bool(give_up[goal])
-                give_up &= attempt.reachable[sl]
-                give_up[goal] = unmapped
-            self.retired[sl] |= give_up
-            self.boxes_retired += 1
-            self.stalls.pop(attempt.key, None)
+            self._retire(attempt, voxel_map)
+
+    def _retire(self, attempt: _Attempt, voxel_map: VoxelMap) -> None:
+        """Give up the attempt's box (module docstring): its reachable unexplored voxels and
+        the goal voxel, or all its unexplored voxels for a viewpoint attempt."""
+        lo, hi = attempt.choice.box_lo, attempt.choice.box_hi
+        sl = tuple(slice(int(a), int(b)) for a, b in zip(lo, hi, strict=True))
+        give_up = ~np.asarray(voxel_map.explored)[sl]
+        if attempt.reachable is not None:  # what is out of reach stays in play
+            goal = tuple(attempt.choice.goal_voxel - lo)
+            unmapped = bool(give_up[goal])
+            give_up &= attempt.reachable[sl]
+            give_up[goal] = unmapped
+        self.retired[sl] |= give_up
+        self.boxes_retired += 1
+        self.stalls.pop(attempt.key, None)
+        self.misses.pop(attempt.key, None)
 
 
 def _key(choice: GoalChoice) -> tuple[int, ...]:
