@@ -504,7 +504,8 @@ class TrajectoryParams:
     waypoint, 0 along the one leaving it. In [0, 1]. Default 0.5."""
     max_yaw_offset_rad: float = 1.5707963267948966
     """ψ_max of (18) [rad]: the yaw stays within ψ_max of ψ_f (the heading to the horizon's end
-    waypoint); widened, when the current yaw is farther off, to that offset plus 0.2 rad so the
+    waypoint); widened, when the current yaw is farther off (or turning away will take it
+    farther before the yaw-acceleration bound can stop it), to that offset plus 0.2 rad so the
     problem stays feasible. In (0, π]. Default π/2."""
 
     barrier_weight_max: float = 100.0
@@ -567,6 +568,23 @@ class TrajectoryParams:
     """k ΔT [s]: the velocity change of the lag term (``tracking_lag_s``) is over this window
     (PX4's velocity loop, MPC_XY_VEL_P_ACC = 1.8 /s, has caught up with a change after about
     this long). At least one step. Default 0.5."""
+    corridor_softening_m: float = 0.15
+    """Addition: over the first stride the collision half-spaces (17) are soft, by at most this
+    much [m]. Each of steps 1 … n_t has a slack σ_j in [0, this] that every face of its
+    corridor may be breached by, at a steep cost (``_SOFT_WEIGHT`` per metre, above the
+    constraint's multipliers, so σ = 0 whenever the hard problem is feasible). What the
+    vehicle is doing now cannot always honour the corridor within a second: a few
+    centimetres outside it (the tracker runs 0.1-0.15 m behind its setpoint in turns, a new
+    path starts at a voxel centre), or moving toward a face too fast to stop short of it,
+    or near a corner whose next corridor the clock reaches before the vehicle can. The hard
+    QP is then infeasible and the vehicle brakes blindly along its velocity; the soft one
+    plans the smallest breach, and from the next stride on the corridor holds as built. Keep
+    it within the margin the radius leaves over the planner's clearance (0.5 - 0.35 = 0.15
+    with the bundled presets; with the default radius, 0.35, a softened stride may come to
+    0.2 m of an obstacle voxel's centre). Measured on the office paths (``tacflight bench
+    mpc --config tactical-greedy``): hard, 130 of 2,841 solves infeasible; soft, none, 157
+    softened by at most 0.05 m. In [0, ``collision_radius_m``) (0: the paper's hard
+    constraint throughout). Default 0.15."""
     corridor_half_width_m: float = 1.0
     """The corridor of a path segment lies within the segment's axis-aligned bounding box grown
     by this much [m]; obstacle points are gathered in it grown by ``collision_radius_m``
@@ -652,6 +670,11 @@ class TrajectoryParams:
                                               f"{self.corridor_directions!r}")
         check_positive(f"{p}.collision_radius_m", self.collision_radius_m)
         check_positive(f"{p}.corridor_half_width_m", self.corridor_half_width_m)
+        check_nonnegative(f"{p}.corridor_softening_m", self.corridor_softening_m)
+        if not self.corridor_softening_m < self.collision_radius_m:
+            _fail(f"{p}.corridor_softening_m", f"must be < {p}.collision_radius_m "
+                                               f"({self.collision_radius_m!r}), got "
+                                               f"{self.corridor_softening_m!r}")
         check_range(f"{p}.tracking_lag_s", self.tracking_lag_s, 0.0, 1.0)
         check_range(f"{p}.tracking_lag_window_s", self.tracking_lag_window_s, self.dt_s,
                     10.0)

@@ -506,3 +506,69 @@ def test_hold_at_sets_the_clock_back_to_where_the_vehicle_is() -> None:
     assert later == pytest.approx(mpc.clock_for(path).speed_at(1.0), rel=0.1)
     follower.hold_at(5.0, 10.0)
     assert follower.progress_at(5.0) == pytest.approx(1.0, abs=0.02)
+
+
+# --------------------------------------------------------------------------------------------
+# Starts the hard problem cannot take: softened corridor, widened yaw bound
+# --------------------------------------------------------------------------------------------
+
+
+def wall_at(x_m: float) -> PointObstacles:
+    ys, zs = np.meshgrid(np.arange(-3.0, 3.01, 0.2), np.arange(0.0, 3.01, 0.2))
+    return PointObstacles(np.stack([np.full(ys.size, x_m), ys.ravel(), zs.ravel()], axis=1))
+
+
+def test_a_start_just_outside_the_corridor_is_softened_over_the_first_stride_only() -> None:
+    # A wall of voxel centres at x = 1 and a path leading away from it: the corridor's +x face
+    # is at 1 - 0.5 (the collision radius). The vehicle hovers 6 cm past it, where the
+    # tracker's lag can leave it; at rest it cannot be back inside one step later.
+    wall = wall_at(1.0)
+    path = WaypointPath(np.array([[0.4, 0.0, 1.2], [-3.0, 0.0, 1.2]]))
+    chi0 = chi_from_kinematics([0.56, 0.0, 1.2], yaw_rad=math.pi)
+    hard = dataclasses.replace(TACTICAL, corridor_softening_m=0.0)
+    with pytest.raises(MpcInfeasible):
+        TacticalMpc(hard, VEHICLE).plan(0.0, chi0, path, 0.0, wall)
+    sol = TacticalMpc(TACTICAL, VEHICLE).plan(0.0, chi0, path, 0.0, wall)
+    assert 0.03 < sol.softening_m <= TACTICAL.corridor_softening_m
+    x = sol.states[:, 0]
+    n_t = TACTICAL.steps_per_stride
+    assert x[1 : n_t + 1].max() <= 0.56 + 0.01  # no farther out than it started
+    assert x[n_t + 1 :].max() <= 0.5 + 0.01  # from the second stride the corridor holds
+    # Hovering in the corridor, nothing is softened: the slack's cost keeps it at 0.
+    inside = TacticalMpc(TACTICAL, VEHICLE).plan(
+        0.0, chi_from_kinematics([0.3, 0.0, 1.2], yaw_rad=math.pi), path, 0.0, wall)
+    assert inside.softening_m == 0.0
+
+
+def test_a_start_farther_outside_than_the_softening_stays_infeasible() -> None:
+    # 0.3 m past the face (0.2 m from the wall's centres): more than corridor_softening_m.
+    path = WaypointPath(np.array([[0.4, 0.0, 1.2], [-3.0, 0.0, 1.2]]))
+    chi0 = chi_from_kinematics([0.8, 0.0, 1.2], yaw_rad=math.pi)
+    with pytest.raises(MpcInfeasible):
+        TacticalMpc(TACTICAL, VEHICLE).plan(0.0, chi0, path, 0.0, wall_at(1.0))
+
+
+def test_corridor_flights_are_not_softened(corridor_flights) -> None:
+    for name, (_, _, sols) in corridor_flights.items():
+        assert max(s.softening_m for s in sols) <= 1e-3, name
+
+
+def test_softening_must_stay_below_the_collision_radius() -> None:
+    with pytest.raises(ValueError, match="corridor_softening_m"):
+        dataclasses.replace(TACTICAL, corridor_softening_m=TACTICAL.collision_radius_m)
+    with pytest.raises(ValueError, match="corridor_softening_m"):
+        dataclasses.replace(TACTICAL, corridor_softening_m=-0.1)
+
+
+def test_a_turn_away_from_the_yaw_target_runs_on_feasibly_and_comes_back() -> None:
+    # ψ_f = 0 (the path runs along +x); the vehicle is at 1.4 rad, turning away at the yaw-rate
+    # bound. At the yaw-acceleration bound it stops 1.5² / (2 x 2) = 0.56 rad farther on, past
+    # ψ_max + 0.2: the bound must be widened past that, or no trajectory exists.
+    path = WaypointPath(np.array([[0.0, 0.0, 1.2], [5.0, 0.0, 1.2]]))
+    chi0 = chi_from_kinematics([0.0, 0.0, 1.2], yaw_rad=1.4)
+    chi0[YAW_RATE] = TACTICAL.max_yaw_rate_rad_s
+    sol = TacticalMpc(TACTICAL, VEHICLE).plan(0.0, chi0, path, 0.0, PointObstacles([]))
+    yaw = sol.states[:, YAW]
+    stop = 1.4 + TACTICAL.max_yaw_rate_rad_s ** 2 / (2 * TACTICAL.max_yaw_accel_rad_s2)
+    assert yaw.max() >= stop - 0.1  # it could not stop sooner
+    assert abs(yaw[-1]) < 1.0  # and turns back toward the target
