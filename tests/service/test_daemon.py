@@ -273,7 +273,13 @@ def test_demo_flies_the_test_room_to_landing_and_the_ground_sees_it(tmp_path):
 
     result = run_demo("test_room", speedup=1.0, workdir=tmp_path, max_wall_s=300)
     f = result.figures
-    assert f["terminated"] == "covered", f
+    # On a failure, say why: the mission's end and the daemon's own account of it.
+    why = {k: f.get(k) for k in ("terminated", "coverage", "mission_time_s", "sim_time_s",
+                                 "wall_s", "daemon_exit_status", "collisions",
+                                 "daemon_health")}
+    daemon_log = (result.workdir / "daemon.log").read_text(errors="replace")
+    why["daemon_log_tail"] = daemon_log.splitlines()[-40:]
+    assert f["terminated"] == "covered", why
     # The daemon, with MAVLink state, TIMESYNC and latest-wins depth frames, maps the room
     # about as well as the in-process lockstep loop (whose own bar, 0.97, is in test_mission):
     # measured 0.953-0.971 against the lockstep's 0.972; what it misses is floor and ceiling
