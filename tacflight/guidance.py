@@ -141,9 +141,6 @@ class GuidanceCounters:
     two in a row; the third holds and replans)."""
     mpc_ticks_skipped: int = 0
     """MPC ticks not solved because a later one was already due (the caller fell behind)."""
-    mpc_softened: int = 0
-    """MPC solves whose first stride breaches a corridor face, by at most
-    ``trajectory.corridor_softening_m`` (the start could not keep it)."""
 
     def as_dict(self) -> dict[str, int]:
         """The counters as a plain dict."""
@@ -913,8 +910,6 @@ class Guidance:
             return
         self._infeasible_run = 0
         self.counters.mpc_solves += 1
-        if sol.softened:
-            self.counters.mpc_softened += 1
         if self._follower.limited:
             self.counters.unseen_holds += 1
             slow = float(np.linalg.norm(state.vel_enu_m_s)) < 0.2

@@ -568,23 +568,19 @@ class TrajectoryParams:
     """k ΔT [s]: the velocity change of the lag term (``tracking_lag_s``) is over this window
     (PX4's velocity loop, MPC_XY_VEL_P_ACC = 1.8 /s, has caught up with a change after about
     this long). At least one step. Default 0.5."""
-    corridor_softening_m: float = 0.15
-    """Addition: over the first stride the collision half-spaces (17) are soft, by at most this
-    much [m]. Each of steps 1 … n_t has a slack σ_j in [0, this] that every face of its
-    corridor may be breached by, at a steep cost (``_SOFT_WEIGHT`` per metre, above the
-    constraint's multipliers, so σ = 0 whenever the hard problem is feasible). What the
-    vehicle is doing now cannot always honour the corridor within a second: a few
-    centimetres outside it (the tracker runs 0.1-0.15 m behind its setpoint in turns, a new
-    path starts at a voxel centre), or moving toward a face too fast to stop short of it,
-    or near a corner whose next corridor the clock reaches before the vehicle can. The hard
-    QP is then infeasible and the vehicle brakes blindly along its velocity; the soft one
-    plans the smallest breach, and from the next stride on the corridor holds as built. Keep
-    it within the margin the radius leaves over the planner's clearance (0.5 - 0.35 = 0.15
-    with the bundled presets; with the default radius, 0.35, a softened stride may come to
-    0.2 m of an obstacle voxel's centre). Measured on the office paths (``tacflight bench
-    mpc --config tactical-greedy``): hard, 130 of 2,841 solves infeasible; soft, none, 157
-    softened by at most 0.05 m. In [0, ``collision_radius_m``) (0: the paper's hard
-    constraint throughout). Default 0.15."""
+    corridor_start_tolerance_m: float = 0.1
+    """Addition: over the first stride, a collision face (17) that the initial position lies
+    outside of by at most this much [m] is moved out to the initial position, no farther (as
+    the other bounds are widened to the initial value there). A vehicle a few centimetres
+    outside its corridor (the tracker runs 0.1-0.15 m behind its setpoint in turns; a new path
+    starts at a voxel centre) cannot be back inside one step later, and the hard QP was
+    infeasible: the vehicle then braked blindly along its velocity. From the second stride
+    the corridor holds as built. A slack on the first stride's faces instead (any breach up to
+    a bound, at a high cost) made more solves feasible but let a receding horizon ride a
+    breach from solve to solve: a reckless mission hit a box in a hairpin turn, softened by
+    0.11-0.14 m for a second on end. Here a plan never goes farther out than the vehicle
+    already is. In [0, 0.25] (0: the paper's hard constraint from the first step).
+    Default 0.1."""
     corridor_half_width_m: float = 1.0
     """The corridor of a path segment lies within the segment's axis-aligned bounding box grown
     by this much [m]; obstacle points are gathered in it grown by ``collision_radius_m``
@@ -670,11 +666,8 @@ class TrajectoryParams:
                                               f"{self.corridor_directions!r}")
         check_positive(f"{p}.collision_radius_m", self.collision_radius_m)
         check_positive(f"{p}.corridor_half_width_m", self.corridor_half_width_m)
-        check_nonnegative(f"{p}.corridor_softening_m", self.corridor_softening_m)
-        if not self.corridor_softening_m < self.collision_radius_m:
-            _fail(f"{p}.corridor_softening_m", f"must be < {p}.collision_radius_m "
-                                               f"({self.collision_radius_m!r}), got "
-                                               f"{self.corridor_softening_m!r}")
+        check_range(f"{p}.corridor_start_tolerance_m", self.corridor_start_tolerance_m, 0.0,
+                    0.25)
         check_range(f"{p}.tracking_lag_s", self.tracking_lag_s, 0.0, 1.0)
         check_range(f"{p}.tracking_lag_window_s", self.tracking_lag_window_s, self.dt_s,
                     10.0)

@@ -38,9 +38,7 @@ with a propeller thrust outside T_min..T_max or |φ| > φ_max or |θ| > θ_max, 
 bound by more than 1 %), ``collisions`` (samples closer to a solid than the vehicle's radius,
 ``planning.vehicle_radius_m``, exact distance from the world); ``constraint_violations`` is their
 sum. ``infeasible`` counts :class:`~tacflight.trajectory.MpcInfeasible` (the run then flies on
-the last good solution, as the daemon's hold would); ``softened`` the solves whose first
-stride breaches a corridor face (``trajectory.corridor_softening_m``), ``max_softening_m`` the
-largest breach.
+the last good solution, as the daemon's hold would).
 """
 
 from __future__ import annotations
@@ -122,8 +120,6 @@ def _fly(world: Any, cfg: Any, args: argparse.Namespace, acc: dict[str, Any]) ->
             acc["qp_warm"].append(sol.info.update_time_s + sol.info.solve_time_s)
             acc["iters"].append(sol.info.iterations)
             acc["pushes"] += int(sol.info.weights_updated)
-            acc["softened"] += int(sol.softened)
-            acc["max_softening_m"] = max(acc["max_softening_m"], sol.softening_m)
             acc["clearance"].append(min(c.clearance_m for c in sol.corridors))
             if k % max(1, args.cold_every) == 0 and k > 0 and mpc.last_qp is not None:
                 p_mat, q, a_mat, lo, hi = mpc.last_qp
@@ -208,8 +204,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     acc: dict[str, Any] = {
         "step": [], "qp_warm": [], "iters": [], "cold": [], "cold_iters": [], "clearance": [],
         "fresh": [], "pair": [], "cold_rho": [], "cold_rho_iters": [], "pair_rho": [],
-        "pushes": 0, "infeasible": 0, "softened": 0, "max_softening_m": 0.0,
-        "limit_breaches": 0, "box_breaches": 0, "collisions": 0,
+        "pushes": 0, "infeasible": 0, "limit_breaches": 0, "box_breaches": 0, "collisions": 0,
         "min_clearance_m": np.inf, "max_speed_m_s": 0.0, "max_tilt_rad": 0.0,
         "min_rotor_n": np.inf, "max_rotor_n": 0.0, "samples": 0, "flight_s": 0.0,
     }
@@ -251,8 +246,6 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         "box_breaches": acc["box_breaches"],
         "collisions": acc["collisions"],
         "infeasible": acc["infeasible"],
-        "softened": acc["softened"],
-        "max_softening_m": acc["max_softening_m"],
         "samples_checked": acc["samples"],
         "flight_time_s": acc["flight_s"],
         "min_clearance_m": float(acc["min_clearance_m"]),

@@ -32,6 +32,8 @@ Constraints (rows of A, l <= A z <= u; per step j = 1 … N the rows are grouped
   each bound is widened to the current value if that lies outside it (an initial state just
   outside a bound must not make the problem infeasible);
 * collision (17): the n_coll half-spaces of a corridor (:mod:`tacflight.trajectory.corridor`)
+  (over the first stride, a face the initial position lies at most
+  ``corridor_start_tolerance_m`` outside of is moved out to it, as for the bounds above)
   on r_j (with ``tracking_lag_s`` τ > 0 on r_j + τ (ṙ_{j-k} - ṙ_j), where the autopilot will
   have the vehicle, see that parameter): step j gets
   the corridor of the path segment the vehicle is due on at t + j ΔT (arc length
@@ -169,17 +171,6 @@ _RHO_TOLERANCE = 3.0
 """ρ is changed only when the target is more than this factor away (each change refactors)."""
 _RHO_MIN, _RHO_MAX = 1e-6, 1e6
 """Clamp of the carried ρ (OSQP's own limits)."""
-_SOFT_WEIGHT = 1e2
-"""Linear cost of the collision slack σ_j (``corridor_softening_m``) per metre: an exact
-penalty, above the half-spaces' multipliers (the cost's position weights are 5-50 per m²), so
-the slack stays 0 whenever the hard problem is feasible. Measured on ``tacflight bench mpc``
-(office paths): 1e3 softened as many solves (157 tactical, 101-105 reckless; all of them
-solves the hard QP fails) but took OSQP 15 iterations (median) instead of 10 with the default
-parameters; 1e2 took 10, as the hard QP."""
-_SOFT_WEIGHT_SQ = 1e2
-"""Quadratic cost of the slack per m² (makes it strictly convex in σ)."""
-_SOFTENED_M = 1e-3
-"""A solve whose slack exceeds this [m] counts as softened (``MpcSolution.softening_m``)."""
 
 
 class MpcInfeasible(RuntimeError):
@@ -229,8 +220,6 @@ class MpcSolution:
     ``corridors``). ``progress_m``: the arc length s used; ``terminal_point_m`` (3,) r̂_{k+ν_s};
     ``terminal_accel_m_s2`` (3,) the final acceleration (24); ``yaw_target_rad`` ψ_f;
     ``barrier_weights`` (N,) the g⁻¹ used; ``offset`` (14,) the solve's origin.
-    ``softening_m``: the largest collision slack σ_j of the first stride (0 when the corridors
-    hold as built; ``corridor_softening_m``).
     """
 
     t0_s: float
@@ -252,17 +241,11 @@ class MpcSolution:
     info: SolveInfo
     model: LinearModel = field(repr=False)
     vehicle: VehicleParams = field(repr=False)
-    softening_m: float = 0.0
 
     @property
     def horizon_steps(self) -> int:
         """N."""
         return len(self.inputs)
-
-    @property
-    def softened(self) -> bool:
-        """Whether the first stride breaches a corridor face (by more than 1 mm)."""
-        return self.softening_m > _SOFTENED_M
 
     @property
     def times_s(self) -> np.ndarray:
@@ -438,18 +421,12 @@ class TacticalMpc:
     def _build_structure(self) -> None:
         p = self.params
         n_steps = self.n_steps
-        self.n_soft = p.steps_per_stride if p.corridor_softening_m > 0.0 else 0
-        """Slack variables σ_1 … σ_{n_t} of the first stride's collision rows (0: hard)."""
-        self.n_main = _NZ * n_steps + N_STATES
-        """Entries of z before the slacks (χ_0, λ_0, … χ_N)."""
-        self.n_vars = self.n_main + self.n_soft
+        self.n_vars = _NZ * n_steps + N_STATES
         self.n_corr_rows = len(self.normals)
         self.n_env_rows = _N_ENV if p.envelope_constraints else 0
         self.rows_per_step = (2 * N_STATES + self.n_corr_rows + self.n_env_rows + _N_SPEED
                               + 1)
-        self.n_step_rows = N_STATES + n_steps * self.rows_per_step
-        """Rows before the slacks' bounds (initial state, then the step blocks)."""
-        self.n_rows = self.n_step_rows + self.n_soft
+        self.n_rows = N_STATES + n_steps * self.rows_per_step
 
         self._r_r = np.asarray(p.weight_r, dtype=float).reshape(3, 3)
         self._r_rl = np.asarray(p.weight_r_lambda, dtype=float).reshape(3, 4)
@@ -470,14 +447,12 @@ class TacticalMpc:
             (base_x[:, None] + self._rl_a[None, :]).ravel(),
             (base_u[:, None] + self._ll_a[None, :]).ravel(),
             _NZ * np.arange(n_steps + 1) + YAW,
-            self.n_main + np.arange(self.n_soft),
         ]
         cols = [
             (base_x[:, None] + self._rr_b[None, :]).ravel(),
             (base_u[:, None] + self._rl_b[None, :]).ravel(),
             (base_u[:, None] + self._ll_b[None, :]).ravel(),
             _NZ * np.arange(n_steps + 1) + YAW,
-            self.n_main + np.arange(self.n_soft),
         ]
         self._p_pattern = _Pattern(np.concatenate(rows), np.concatenate(cols),
                                    (self.n_vars, self.n_vars))
@@ -531,14 +506,6 @@ class TacticalMpc:
             add(corr_rows[nonzero], (corr_cols + VEL.start)[nonzero], -lag_n[nonzero])
             add(corr_rows[nonzero],
                 (back[:, None, None] + VEL.start + cc[None])[nonzero], lag_n[nonzero])
-        # the first stride's collision rows: n·(…) - σ_j <= f, and 0 <= σ_j <= softening
-        soft = np.arange(self.n_soft)
-        self._soft_corr_rows = (row0[soft, None] + 2 * N_STATES
-                                + np.arange(self.n_corr_rows)[None, :])
-        add(self._soft_corr_rows, np.broadcast_to(self.n_main + soft[:, None],
-                                                  self._soft_corr_rows.shape),
-            np.full(self._soft_corr_rows.shape, -1.0))
-        add(self.n_step_rows + soft, self.n_main + soft, np.ones(self.n_soft))
         if self.n_env_rows:
             beta = min(self.vehicle.max_roll_rad, self.vehicle.max_pitch_rad)
             k = math.cos(math.pi / 8) * math.tan(beta)
@@ -870,19 +837,8 @@ class TacticalMpc:
         # --- re-simulate, check, recover ----------------------------------------------------
         lam = z[: _NZ * n_steps].reshape(n_steps, _NZ)[:, N_STATES:]
         local = self._simulate(x0, lam)
-        z_sim = np.concatenate([np.hstack([local[:-1], lam]).ravel(), local[-1],
-                                np.zeros(self.n_soft)])
+        z_sim = np.concatenate([np.hstack([local[:-1], lam]).ravel(), local[-1]])
         az = self._a_matrix @ z_sim
-        softening = 0.0
-        if self.n_soft:
-            # The slack the re-simulated trajectory needs, within its bound (beyond it, the
-            # breach shows on the collision row itself).
-            need = np.max(az[self._soft_corr_rows] - hi_b[self._soft_corr_rows], axis=1)
-            sigma = np.clip(need, 0.0, p.corridor_softening_m)
-            z_sim[self.n_main:] = sigma
-            az[self._soft_corr_rows] -= sigma[:, None]
-            az[self.n_step_rows:] = sigma
-            softening = float(np.max(sigma))
         viol = np.maximum(np.maximum(lo_b - az, az - hi_b), 0.0)
         worst_row = int(np.argmax(viol / self._row_tol))
         worst = float(viol[worst_row])
@@ -908,7 +864,6 @@ class TacticalMpc:
             t0_s=float(t_s), dt_s=p.dt_s, states=states, inputs=lam, snap_m_s4=snap,
             yaw_accel_rad_s2=yaw_acc, flat=flat, limits=limits, corridors=tuple(corridors),
             step_corridor=step_corridor, progress_m=s0, terminal_point_m=terminal.copy(),
-            softening_m=softening,
             terminal_accel_m_s2=acc_end, yaw_target_rad=float(yaw_f), barrier_weights=w_inv,
             offset=offset,
             info=SolveInfo(status_name, int(info.iter), setup_time, update_time,
@@ -985,7 +940,6 @@ class TacticalMpc:
             rl[:, self._rl_a, self._rl_b].ravel(),
             ll[:, self._ll_a, self._ll_b].ravel(),
             psi,
-            np.full(self.n_soft, 2.0 * _SOFT_WEIGHT_SQ),
         ])
 
     def _q_vector(self, held: np.ndarray, target_loc: np.ndarray, waypoints_loc: np.ndarray,
@@ -1006,7 +960,6 @@ class TacticalMpc:
         qz[:, POS] = q_r
         qz[:, N_STATES:] = (-2.0 * w_rl[:, None] * (tgt @ self._r_rl)
                             + self._disc[:, None] * self._q_l[None, :])
-        q[self.n_main:] = _SOFT_WEIGHT
         return q
 
     def _bounds(self, x0: np.ndarray, corridors: list[Corridor], step_corridor: np.ndarray,
@@ -1020,10 +973,8 @@ class TacticalMpc:
         hi = np.empty(self.n_rows)
         lo[:N_STATES] = x0
         hi[:N_STATES] = x0
-        blk_lo = lo[N_STATES : self.n_step_rows].reshape(n_steps, k_rows)
-        blk_hi = hi[N_STATES : self.n_step_rows].reshape(n_steps, k_rows)
-        lo[self.n_step_rows:] = 0.0
-        hi[self.n_step_rows:] = p.corridor_softening_m
+        blk_lo = lo[N_STATES:].reshape(n_steps, k_rows)
+        blk_hi = hi[N_STATES:].reshape(n_steps, k_rows)
         blk_lo[:, :N_STATES] = 0.0
         blk_hi[:, :N_STATES] = 0.0
         box_lo = np.empty((n_steps, N_STATES))
@@ -1056,7 +1007,18 @@ class TacticalMpc:
         offsets = np.stack([c.offsets for c in corridors])[step_corridor]  # (N, n_coll)
         c0 = 2 * N_STATES
         blk_lo[:, c0 : c0 + self.n_corr_rows] = -_INF
-        blk_hi[:, c0 : c0 + self.n_corr_rows] = offsets - self.normals @ terminal
+        corr_hi = offsets - self.normals @ terminal
+        tol = p.corridor_start_tolerance_m
+        if tol > 0.0:
+            # A start just outside a face: over the first stride that face is moved out to
+            # it (no farther). With the lag term the row also grows by τ n·ṙ_0 while an
+            # outward velocity is braked within the window: that much is the model's.
+            n_v0 = self.normals @ x0[VEL]
+            at_start = self.normals @ x0[POS] + p.tracking_lag_s * np.maximum(n_v0, 0.0)
+            first_hi = corr_hi[first]
+            out = (at_start > first_hi) & (at_start <= first_hi + tol)
+            corr_hi[first] = np.where(out, at_start, first_hi)
+        blk_hi[:, c0 : c0 + self.n_corr_rows] = corr_hi
         if self.n_env_rows:
             e0 = c0 + self.n_corr_rows
             blk_lo[:, e0 : e0 + _N_ENV] = -_INF
@@ -1102,16 +1064,13 @@ class TacticalMpc:
                 lam = 2.0 * lam - older[1]
                 y = 2.0 * y - older[2]
         chi = self._simulate(x0, lam)
-        x = np.concatenate([np.hstack([chi[:-1], lam]).ravel(), chi[-1], np.zeros(self.n_soft)])
+        x = np.concatenate([np.hstack([chi[:-1], lam]).ravel(), chi[-1]])
         return x, np.array(y, dtype=float)
 
     def describe_row(self, row: int) -> str:
         """A name for constraint row ``row`` of the QP (for error messages)."""
         if row < N_STATES:
             return f"initial state [{row}]"
-        if row >= self.n_step_rows:
-            return (f"collision slack (corridor_softening_m) at step "
-                    f"{row - self.n_step_rows + 1}")
         step, k = divmod(row - N_STATES, self.rows_per_step)
         step += 1
         names = ["x", "y", "z", "vx", "vy", "vz", "ax", "ay", "az", "jx", "jy", "jz", "yaw",

@@ -518,46 +518,45 @@ def wall_at(x_m: float) -> PointObstacles:
     return PointObstacles(np.stack([np.full(ys.size, x_m), ys.ravel(), zs.ravel()], axis=1))
 
 
-def test_a_start_just_outside_the_corridor_is_softened_over_the_first_stride_only() -> None:
+def test_a_start_just_outside_the_corridor_widens_that_face_over_the_first_stride_only(
+        ) -> None:
     # A wall of voxel centres at x = 1 and a path leading away from it: the corridor's +x face
     # is at 1 - 0.5 (the collision radius). The vehicle hovers 6 cm past it, where the
     # tracker's lag can leave it; at rest it cannot be back inside one step later.
     wall = wall_at(1.0)
     path = WaypointPath(np.array([[0.4, 0.0, 1.2], [-3.0, 0.0, 1.2]]))
     chi0 = chi_from_kinematics([0.56, 0.0, 1.2], yaw_rad=math.pi)
-    hard = dataclasses.replace(TACTICAL, corridor_softening_m=0.0)
+    hard = dataclasses.replace(TACTICAL, corridor_start_tolerance_m=0.0)
     with pytest.raises(MpcInfeasible):
         TacticalMpc(hard, VEHICLE).plan(0.0, chi0, path, 0.0, wall)
     sol = TacticalMpc(TACTICAL, VEHICLE).plan(0.0, chi0, path, 0.0, wall)
-    assert 0.03 < sol.softening_m <= TACTICAL.corridor_softening_m
     x = sol.states[:, 0]
     n_t = TACTICAL.steps_per_stride
-    assert x[1 : n_t + 1].max() <= 0.56 + 0.01  # no farther out than it started
+    assert x[1 : n_t + 1].max() <= 0.56 + 0.01  # never farther out than it started
     assert x[n_t + 1 :].max() <= 0.5 + 0.01  # from the second stride the corridor holds
-    # Hovering in the corridor, nothing is softened: the slack's cost keeps it at 0.
-    inside = TacticalMpc(TACTICAL, VEHICLE).plan(
-        0.0, chi_from_kinematics([0.3, 0.0, 1.2], yaw_rad=math.pi), path, 0.0, wall)
-    assert inside.softening_m == 0.0
 
 
-def test_a_start_farther_outside_than_the_softening_stays_infeasible() -> None:
-    # 0.3 m past the face (0.2 m from the wall's centres): more than corridor_softening_m.
+def test_a_start_farther_outside_than_the_tolerance_stays_infeasible() -> None:
+    # 0.3 m past the face (0.2 m from the wall's centres): more than corridor_start_tolerance_m.
     path = WaypointPath(np.array([[0.4, 0.0, 1.2], [-3.0, 0.0, 1.2]]))
     chi0 = chi_from_kinematics([0.8, 0.0, 1.2], yaw_rad=math.pi)
     with pytest.raises(MpcInfeasible):
         TacticalMpc(TACTICAL, VEHICLE).plan(0.0, chi0, path, 0.0, wall_at(1.0))
 
 
-def test_corridor_flights_are_not_softened(corridor_flights) -> None:
-    for name, (_, _, sols) in corridor_flights.items():
-        assert max(s.softening_m for s in sols) <= 1e-3, name
+def test_a_start_moving_out_of_the_corridor_is_not_given_room() -> None:
+    # Inside the corridor, 4 cm short of its face, but moving at it at 1.5 m/s: no face is
+    # widened for a start inside, and no trajectory stops in time.
+    path = WaypointPath(np.array([[0.4, 0.0, 1.2], [-3.0, 0.0, 1.2]]))
+    chi0 = chi_from_kinematics([0.46, 0.0, 1.2], vel_enu_m_s=[1.5, 0.0, 0.0])
+    with pytest.raises(MpcInfeasible):
+        TacticalMpc(TACTICAL, VEHICLE).plan(0.0, chi0, path, 0.0, wall_at(1.0))
 
 
-def test_softening_must_stay_below_the_collision_radius() -> None:
-    with pytest.raises(ValueError, match="corridor_softening_m"):
-        dataclasses.replace(TACTICAL, corridor_softening_m=TACTICAL.collision_radius_m)
-    with pytest.raises(ValueError, match="corridor_softening_m"):
-        dataclasses.replace(TACTICAL, corridor_softening_m=-0.1)
+def test_the_start_tolerance_is_bounded() -> None:
+    for bad in (-0.1, 0.3):
+        with pytest.raises(ValueError, match="corridor_start_tolerance_m"):
+            dataclasses.replace(TACTICAL, corridor_start_tolerance_m=bad)
 
 
 def test_a_turn_away_from_the_yaw_target_runs_on_feasibly_and_comes_back() -> None:
