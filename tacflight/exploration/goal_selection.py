@@ -308,6 +308,31 @@ def line_of_sight(occupied: np.ndarray, a_ijk: np.ndarray, b_ijk: np.ndarray) ->
     return not bool(occupied[cells[:, 0], cells[:, 1], cells[:, 2]].any())
 
 
+def first_in_sight(occupied: np.ndarray, from_ijk: np.ndarray, to_ijk: np.ndarray) -> int:
+    """The index of the first of the voxels ``from_ijk`` (C, 3) with :func:`line_of_sight` to
+    ``to_ijk`` (3,), or -1: the same test (the same samples, the same cells) for all C at once.
+    One batch instead of C calls: the viewpoint search at a mission's tail made ~5,000 checks a
+    goal selection, 90 % of its time one by one."""
+    a = np.asarray(from_ijk, dtype=np.int64).reshape(-1, 3)
+    b = np.asarray(to_ijk, dtype=np.int64)
+    if len(a) == 0:
+        return -1
+    delta = (b - a).astype(float)
+    n = np.maximum(2, np.ceil(4.0 * np.max(np.abs(delta), axis=1)).astype(np.int64)) + 1
+    m = int(n.max()) - 2  # interior samples of the longest segment
+    if m <= 0:
+        return 0
+    k = np.arange(1, m + 1, dtype=float)
+    f = k[None, :] * (1.0 / (n[:, None] - 1))  # as np.linspace(0, 1, n)[1:-1], row by row
+    cells = np.floor(a[:, None, :] + 0.5 + f[:, :, None] * delta[:, None, :]).astype(np.int64)
+    inner = k[None, :] <= (n[:, None] - 2)
+    ends = (cells == a[:, None, :]).all(axis=2) | (cells == b).all(axis=2)
+    cells = np.where((inner & ~ends)[:, :, None], cells, a[:, None, :])  # masked: the start
+    hit = occupied[cells[..., 0], cells[..., 1], cells[..., 2]] & inner & ~ends
+    clear = np.flatnonzero(~hit.any(axis=1))
+    return int(clear[0]) if clear.size else -1
+
+
 def find_viewpoint(
     view: ViewCone,
     target_ijk: np.ndarray,
@@ -348,10 +373,8 @@ def find_viewpoint(
         near = max_checks // 2
         spread = np.linspace(near, order.size - 1, max_checks - near).round().astype(np.int64)
         order = np.concatenate([order[:near], order[np.unique(spread)]])
-    for k in order:
-        if line_of_sight(occupied, reachable_ijk[k], target_ijk):
-            return reachable_ijk[k].copy()
-    return None
+    first = first_in_sight(occupied, reachable_ijk[order], target_ijk)
+    return None if first < 0 else reachable_ijk[order[first]].copy()
 
 
 def view_target(part: Partition, index: int, unexplored: np.ndarray) -> np.ndarray | None:

@@ -21,6 +21,7 @@ from tacflight.exploration.goal_selection import (
     ARRIVED_M,
     MAX_MISSED_ATTEMPTS,
     blend_point,
+    first_in_sight,
     line_of_sight,
 )
 from tacflight.mapping import FREE, OCCUPIED, VoxelMap
@@ -369,6 +370,25 @@ def test_line_of_sight_is_blocked_by_an_occupied_voxel_only() -> None:
     occ[5, 1, 1] = False
     occ[0, 1, 1] = occ[9, 1, 1] = True  # the ends themselves do not block
     assert line_of_sight(occ, a, b)
+
+
+def test_the_batched_line_of_sight_test_agrees_with_the_single_one() -> None:
+    # Random clutter, random starts and ends (some equal, some adjacent, some across the
+    # grid): the batch names exactly the first start the one-by-one test clears.
+    rng = np.random.default_rng(7)
+    for trial in range(60):
+        occ = rng.random((24, 20, 12)) < rng.uniform(0.02, 0.3)
+        target = rng.integers(0, occ.shape)
+        starts = rng.integers(0, occ.shape, size=(int(rng.integers(1, 40)), 3))
+        if trial % 5 == 0:
+            starts[0] = target  # a start at the target itself
+        if trial % 7 == 0:
+            starts[-1] = np.minimum(target + 1, np.array(occ.shape) - 1)
+        single = [line_of_sight(occ, a, target) for a in starts]
+        expected = single.index(True) if any(single) else -1
+        assert first_in_sight(occ, starts, target) == expected, trial
+    assert first_in_sight(np.zeros((3, 3, 3), bool), np.zeros((0, 3), int),
+                          np.array([1, 1, 1])) == -1
 
 
 def test_viewpoint_sees_the_target_within_the_cone_nearest_the_vehicle() -> None:
