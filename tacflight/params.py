@@ -571,7 +571,8 @@ class TrajectoryParams:
     corridor_start_tolerance_m: float = 0.1
     """Addition: over the first stride, a collision face (17) that the initial position lies
     outside of by at most this much [m] is moved out to the initial position, no farther (as
-    the other bounds are widened to the initial value there). A vehicle a few centimetres
+    the other bounds are widened to the initial value there; with ``tracking_lag_s``, to where
+    an instant brake would leave the vehicle, τ n·ṙ_0 on along an outward velocity). A vehicle a few centimetres
     outside its corridor (the tracker runs 0.1-0.15 m behind its setpoint in turns; a new path
     starts at a voxel centre) cannot be back inside one step later, and the hard QP was
     infeasible: the vehicle then braked blindly along its velocity. From the second stride
