@@ -572,13 +572,13 @@ class TrajectoryParams:
     """Addition: over the first stride, a collision face (17) that the initial position lies
     outside of by at most this much [m] is moved out to the initial position, no farther (as
     the other bounds are widened to the initial value there; with ``tracking_lag_s``, to where
-    an instant brake would leave the vehicle, τ n·ṙ_0 on along an outward velocity). A vehicle a few centimetres
-    outside its corridor (the tracker runs 0.1-0.15 m behind its setpoint in turns; a new path
-    starts at a voxel centre) cannot be back inside one step later, and the hard QP was
-    infeasible: the vehicle then braked blindly along its velocity. From the second stride
-    the corridor holds as built. A slack on the first stride's faces instead (any breach up to
-    a bound, at a high cost) made more solves feasible but let a receding horizon ride a
-    breach from solve to solve: a reckless mission hit a box in a hairpin turn, softened by
+    an instant brake would leave the vehicle, τ n·ṙ_0 on along an outward velocity). A vehicle
+    a few centimetres outside its corridor (the tracker runs 0.1-0.15 m behind its setpoint in
+    turns; a new path starts at a voxel centre) cannot be back inside one step later, and the
+    hard QP was infeasible: the vehicle then braked blindly along its velocity. From the second
+    stride the corridor holds as built. A slack on the first stride's faces instead (any
+    breach up to a bound, at a high cost) made more solves feasible but let a receding horizon
+    ride a breach from solve to solve: a reckless mission hit a box in a hairpin turn, softened by
     0.11-0.14 m for a second on end. Here a plan never goes farther out than the vehicle
     already is. In [0, 0.25] (0: the paper's hard constraint from the first step).
     Default 0.1."""

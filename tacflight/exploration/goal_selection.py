@@ -298,37 +298,29 @@ def is_covered(part: Partition, accessible: np.ndarray, params: ExplorationParam
 def line_of_sight(occupied: np.ndarray, a_ijk: np.ndarray, b_ijk: np.ndarray) -> bool:
     """Whether the segment between the centres of voxels ``a_ijk`` and ``b_ijk`` passes no
     occupied voxel (both ends excluded), sampled at a quarter voxel."""
-    a = np.asarray(a_ijk, dtype=float)
-    b = np.asarray(b_ijk, dtype=float)
-    n = max(2, math.ceil(4.0 * float(np.max(np.abs(b - a)))) + 1)
-    f = np.linspace(0.0, 1.0, n)[1:-1, None]
-    cells = np.unique(np.floor(a + 0.5 + f * (b - a)).astype(np.int64), axis=0)
-    ends = (cells == np.asarray(a_ijk)).all(axis=1) | (cells == np.asarray(b_ijk)).all(axis=1)
-    cells = cells[~ends]
-    return not bool(occupied[cells[:, 0], cells[:, 1], cells[:, 2]].any())
+    return first_in_sight(occupied, np.asarray(a_ijk).reshape(1, 3), b_ijk) == 0
 
 
 def first_in_sight(occupied: np.ndarray, from_ijk: np.ndarray, to_ijk: np.ndarray) -> int:
-    """The index of the first of the voxels ``from_ijk`` (C, 3) with :func:`line_of_sight` to
-    ``to_ijk`` (3,), or -1: the same test (the same samples, the same cells) for all C at once.
-    One batch instead of C calls: the viewpoint search at a mission's tail made ~5,000 checks a
-    goal selection, 90 % of its time one by one."""
+    """The index of the first of the voxels ``from_ijk`` (C, 3) with a line of sight to
+    ``to_ijk`` (3,), or -1. Each segment between voxel centres is sampled at a quarter voxel
+    (n = max(2, ⌈4 max|Δ|⌉) + 1 points, ends included) and its cells other than the two ends
+    are looked up in ``occupied``; all C segments at once, one batch instead of C calls (the
+    viewpoint search at a mission's tail made ~5,000 checks a goal selection, 90 % of its time
+    one by one)."""
     a = np.asarray(from_ijk, dtype=np.int64).reshape(-1, 3)
     b = np.asarray(to_ijk, dtype=np.int64)
     if len(a) == 0:
         return -1
     delta = (b - a).astype(float)
     n = np.maximum(2, np.ceil(4.0 * np.max(np.abs(delta), axis=1)).astype(np.int64)) + 1
-    m = int(n.max()) - 2  # interior samples of the longest segment
-    if m <= 0:
-        return 0
-    k = np.arange(1, m + 1, dtype=float)
+    k = np.arange(1, int(n.max()) - 1, dtype=float)  # interior samples (at least one)
     f = k[None, :] * (1.0 / (n[:, None] - 1))  # as np.linspace(0, 1, n)[1:-1], row by row
     cells = np.floor(a[:, None, :] + 0.5 + f[:, :, None] * delta[:, None, :]).astype(np.int64)
-    inner = k[None, :] <= (n[:, None] - 2)
     ends = (cells == a[:, None, :]).all(axis=2) | (cells == b).all(axis=2)
-    cells = np.where((inner & ~ends)[:, :, None], cells, a[:, None, :])  # masked: the start
-    hit = occupied[cells[..., 0], cells[..., 1], cells[..., 2]] & inner & ~ends
+    check = (k[None, :] <= (n[:, None] - 2)) & ~ends
+    cells = np.where(check[:, :, None], cells, a[:, None, :])  # unchecked: a cell in bounds
+    hit = occupied[cells[..., 0], cells[..., 1], cells[..., 2]] & check
     clear = np.flatnonzero(~hit.any(axis=1))
     return int(clear[0]) if clear.size else -1
 

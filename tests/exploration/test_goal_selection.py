@@ -372,9 +372,20 @@ def test_line_of_sight_is_blocked_by_an_occupied_voxel_only() -> None:
     assert line_of_sight(occ, a, b)
 
 
+def _one_line_of_sight(occupied: np.ndarray, a: np.ndarray, b: np.ndarray) -> bool:
+    """The line-of-sight test written for one segment: quarter-voxel samples between the
+    centres, the cells other than the two ends."""
+    a, b = np.asarray(a), np.asarray(b)
+    n = max(2, int(np.ceil(4.0 * np.max(np.abs(b - a))))) + 1
+    f = np.linspace(0.0, 1.0, n)[1:-1, None]
+    cells = np.unique(np.floor(a + 0.5 + f * (b - a)).astype(np.int64), axis=0)
+    cells = cells[~((cells == a).all(axis=1) | (cells == b).all(axis=1))]
+    return not bool(occupied[cells[:, 0], cells[:, 1], cells[:, 2]].any())
+
+
 def test_the_batched_line_of_sight_test_agrees_with_the_single_one() -> None:
     # Random clutter, random starts and ends (some equal, some adjacent, some across the
-    # grid): the batch names exactly the first start the one-by-one test clears.
+    # grid): the batch names exactly the first start the one-segment test clears.
     rng = np.random.default_rng(7)
     for trial in range(60):
         occ = rng.random((24, 20, 12)) < rng.uniform(0.02, 0.3)
@@ -384,7 +395,8 @@ def test_the_batched_line_of_sight_test_agrees_with_the_single_one() -> None:
             starts[0] = target  # a start at the target itself
         if trial % 7 == 0:
             starts[-1] = np.minimum(target + 1, np.array(occ.shape) - 1)
-        single = [line_of_sight(occ, a, target) for a in starts]
+        single = [_one_line_of_sight(occ, a, target) for a in starts]
+        assert [line_of_sight(occ, a, target) for a in starts] == single
         expected = single.index(True) if any(single) else -1
         assert first_in_sight(occ, starts, target) == expected, trial
     assert first_in_sight(np.zeros((3, 3, 3), bool), np.zeros((0, 3), int),

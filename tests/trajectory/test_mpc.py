@@ -1,5 +1,6 @@
 """The MPC QP (13), (17)-(26): behaviour, constraints, boundary conditions and failures."""
 
+import contextlib
 import dataclasses
 import math
 
@@ -509,13 +510,8 @@ def test_hold_at_sets_the_clock_back_to_where_the_vehicle_is() -> None:
 
 
 # --------------------------------------------------------------------------------------------
-# Starts the hard problem cannot take: softened corridor, widened yaw bound
+# Starts the hard problem cannot take: a start outside its corridor, a turn away from ψ_f
 # --------------------------------------------------------------------------------------------
-
-
-def wall_at(x_m: float) -> PointObstacles:
-    ys, zs = np.meshgrid(np.arange(-3.0, 3.01, 0.2), np.arange(0.0, 3.01, 0.2))
-    return PointObstacles(np.stack([np.full(ys.size, x_m), ys.ravel(), zs.ravel()], axis=1))
 
 
 def test_a_start_just_outside_the_corridor_widens_that_face_over_the_first_stride_only(
@@ -523,7 +519,7 @@ def test_a_start_just_outside_the_corridor_widens_that_face_over_the_first_strid
     # A wall of voxel centres at x = 1 and a path leading away from it: the corridor's +x face
     # is at 1 - 0.5 (the collision radius). The vehicle hovers 6 cm past it, where the
     # tracker's lag can leave it; at rest it cannot be back inside one step later.
-    wall = wall_at(1.0)
+    wall = wall_ahead(1.0)
     path = WaypointPath(np.array([[0.4, 0.0, 1.2], [-3.0, 0.0, 1.2]]))
     chi0 = chi_from_kinematics([0.56, 0.0, 1.2], yaw_rad=math.pi)
     hard = dataclasses.replace(TACTICAL, corridor_start_tolerance_m=0.0)
@@ -541,16 +537,35 @@ def test_a_start_farther_outside_than_the_tolerance_stays_infeasible() -> None:
     path = WaypointPath(np.array([[0.4, 0.0, 1.2], [-3.0, 0.0, 1.2]]))
     chi0 = chi_from_kinematics([0.8, 0.0, 1.2], yaw_rad=math.pi)
     with pytest.raises(MpcInfeasible):
-        TacticalMpc(TACTICAL, VEHICLE).plan(0.0, chi0, path, 0.0, wall_at(1.0))
+        TacticalMpc(TACTICAL, VEHICLE).plan(0.0, chi0, path, 0.0, wall_ahead(1.0))
 
 
-def test_a_start_moving_out_of_the_corridor_is_not_given_room() -> None:
-    # Inside the corridor, 4 cm short of its face, but moving at it at 1.5 m/s: no face is
-    # widened for a start inside, and no trajectory stops in time.
+def test_only_the_faces_a_start_lies_outside_of_are_widened() -> None:
+    # The QP's collision bounds with the tolerance against without it: from inside the
+    # corridor (at rest, 4 cm short of the +x face) they are the same; from 6 cm past it only
+    # faces of the first stride differ, each moved out to the start and no farther.
     path = WaypointPath(np.array([[0.4, 0.0, 1.2], [-3.0, 0.0, 1.2]]))
-    chi0 = chi_from_kinematics([0.46, 0.0, 1.2], vel_enu_m_s=[1.5, 0.0, 0.0])
-    with pytest.raises(MpcInfeasible):
-        TacticalMpc(TACTICAL, VEHICLE).plan(0.0, chi0, path, 0.0, wall_at(1.0))
+    hard = dataclasses.replace(TACTICAL, corridor_start_tolerance_m=0.0)
+    n_t = TACTICAL.steps_per_stride
+    for x0, widened in ((0.46, False), (0.56, True)):
+        chi0 = chi_from_kinematics([x0, 0.0, 1.2], yaw_rad=math.pi)
+        bounds = []
+        for params in (TACTICAL, hard):
+            mpc = TacticalMpc(params, VEHICLE)
+            with contextlib.suppress(MpcInfeasible):  # the QP was posed all the same
+                mpc.plan(0.0, chi0, path, 0.0, wall_ahead(1.0))
+            bounds.append(mpc.last_qp[4])
+        rows = np.flatnonzero(bounds[0] != bounds[1])
+        assert (rows.size > 0) == widened, x0
+        for r in rows:
+            name = mpc.describe_row(int(r))
+            assert name.startswith("collision half-space (17)"), name
+            assert int(name.rsplit(" ", 1)[1]) <= n_t, name
+        # The initial-state rows hold χ_0 in the solve's coordinates: the start's own value.
+        at_start = mpc.normals @ bounds[0][POS]
+        for r in rows:
+            k = int(mpc.describe_row(int(r)).split()[3])
+            assert bounds[0][r] == pytest.approx(at_start[k]) and bounds[0][r] > bounds[1][r]
 
 
 def test_the_start_tolerance_is_bounded() -> None:
