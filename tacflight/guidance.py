@@ -51,6 +51,7 @@ from scipy import ndimage
 
 from tacflight.exploration import GoalSelector, ViewCone
 from tacflight.mapping import FREE, OCCUPIED, UNEXPLORED, VoxelMap
+from tacflight.mapping.cover import CoverField, CoverView
 from tacflight.messages import DepthFrame, Pose, Setpoint, VehicleState, quat_from_euler
 from tacflight.params import Config, MapParams
 from tacflight.planning import GoalUnreachable, LpaStarPlanner, PlanTimeout, StartOccupied
@@ -178,7 +179,12 @@ class Guidance:
         self._unseen_zone = np.zeros(self.map.shape, dtype=bool)
         self._unseen_version = -1
         self._update_unseen_zone()
-        self.planner.update_map(self._banded(self.map.distance_grid()), None)
+        self.cover: CoverField | None = None
+        """Cover for the shelter terms (``guidance.cover_in_band_only``), or None: all of O."""
+        band = np.flatnonzero(~self._out_of_band)
+        if self.params.cover_in_band_only and band.size:
+            self.cover = CoverField(self.map.grid, int(band[0]), int(band[-1]) + 1)
+        self.planner.update_map(self._banded(self.map.distance_grid()), None, self._shelter())
         self.counters = GuidanceCounters()
         self.phase = Phase.TAKEOFF
         self.events: dict[str, float] = {}
@@ -192,7 +198,7 @@ class Guidance:
         self._resume = Phase.EXPLORE
         self._pending_o: list[np.ndarray] = []
         self._snapshot: VoxelMap = copy.deepcopy(self.map)
-        self._obstacles = _SeenObstacles(self._snapshot, self._unseen_layers)
+        self._obstacles = _SeenObstacles(self._snapshot, self._unseen_layers, self._cover_view())
         self._next_replan_t = -math.inf
         self._replan_now = False
         self._mpc_t0 = 0.0
@@ -516,7 +522,8 @@ class Guidance:
         if self._pending_o:
             changed = np.unique(np.concatenate(self._pending_o))
             self._pending_o.clear()
-            self.planner.update_map(self._banded(self.map.distance_grid()), changed)
+            self.planner.update_map(self._banded(self.map.distance_grid()), changed,
+                                    self._shelter())
         self._refresh_snapshot()
         pos = np.asarray(state.position_enu_m, dtype=float)
         mission = self._resume
@@ -566,7 +573,21 @@ class Guidance:
         if self._snapshot.version != self.map.version:
             self.map.distance_grid()  # computed once, carried into the copy
             self._snapshot = copy.deepcopy(self.map)
-            self._obstacles = _SeenObstacles(self._snapshot, self._unseen_layers)
+            self._obstacles = _SeenObstacles(self._snapshot, self._unseen_layers,
+                                             self._cover_view())
+
+    def _shelter(self) -> np.ndarray | None:
+        """The distance to cover κ is taken of (None: the planner's own distance field)."""
+        if self.cover is None:
+            return None
+        self.cover.sync(self.map)
+        return self.cover.distance_grid()
+
+    def _cover_view(self) -> CoverView | None:
+        if self.cover is None:
+            return None
+        self.cover.sync(self.map)
+        return self.cover.view()
 
     def _replan_return(self, t: float, state: VehicleState, pos: np.ndarray) -> None:
         gp = self.params
@@ -1040,10 +1061,13 @@ BLIND_STEP_M = 0.25
 class _SeenObstacles:
     """The obstacle query the MPC sees: the map snapshot's O, plus (for the collision
     constraints (17) only) the unexplored voxels above the flight band (``guidance.
-    unseen_above_band_is_obstacle``); r_O and d2(·, O) of the tactical terms stay O's."""
+    unseen_above_band_is_obstacle``); r_O and d2(·, O) of the tactical terms are the cover's
+    (``guidance.cover_in_band_only``), or O's when ``cover`` is None."""
 
-    def __init__(self, snapshot: VoxelMap, layers: np.ndarray) -> None:
+    def __init__(self, snapshot: VoxelMap, layers: np.ndarray,
+                 cover: CoverView | None = None) -> None:
         self._map = snapshot
+        self._shelter: VoxelMap | CoverView = snapshot if cover is None else cover
         self._layers = layers
         self._any = bool(layers.any())
         self.version = snapshot.version
@@ -1056,10 +1080,10 @@ class _SeenObstacles:
         return np.concatenate([points, unseen]) if len(unseen) else points
 
     def nearest_obstacle_point(self, points_m: np.ndarray) -> np.ndarray:
-        return self._map.nearest_obstacle_point(points_m)
+        return self._shelter.nearest_obstacle_point(points_m)
 
     def obstacle_distance(self, points_m: np.ndarray) -> np.ndarray:
-        return self._map.obstacle_distance(points_m)
+        return self._shelter.obstacle_distance(points_m)
 
 
 def _direction_of(state: VehicleState) -> np.ndarray:

@@ -871,6 +871,16 @@ class GuidanceParams:
     """... and voxels more than this [m] above the home point (nor what lies above it).
     > 0. Default 1.0."""
 
+    cover_in_band_only: bool = True
+    """Cover, for the shelter terms (κ of (3)/(5) in the path cost, r_O of (22) and the
+    distance bands of (24)-(26) in the MPC), is the part of O whose voxel centres lie in the
+    flight band (walls, furniture, pillars at the heights flown), not the floor or the ceiling
+    (:mod:`tacflight.mapping.cover`). Addition: the paper measures these terms to all of O; at
+    1.2 m above a mapped floor every voxel of the band is then 1.2-1.4 m from O, inside the
+    shelter band [μ6, μ7], κ is near its minimum everywhere and nothing pulls a path toward a
+    wall. False: all of O, as the paper. Collision avoidance always uses all of O. Default
+    true."""
+
     planning_margin_m: float = 0.15
     """Extra clearance [m] the guidance asks of the planner on top of
     ``planning.clearance_m``: the distance field LPA* sees is this much smaller (voxels in O
@@ -927,7 +937,8 @@ class GuidanceParams:
         check_nonnegative(f"{p}.planning_margin_m", self.planning_margin_m)
         _check_int(f"{p}.max_goal_retries", self.max_goal_retries, 1, MAX_ATTEMPTS)
         check_range(f"{p}.view_fov_fraction", self.view_fov_fraction, 0.0, 1.0, lo_open=True)
-        for flag in ("unseen_above_band_is_obstacle", "stop_short_of_unseen", "view_goals"):
+        for flag in ("unseen_above_band_is_obstacle", "stop_short_of_unseen", "view_goals",
+                     "cover_in_band_only"):
             if not isinstance(getattr(self, flag), bool):
                 _fail(f"{p}.{flag}", f"must be true or false, got {getattr(self, flag)!r}")
 

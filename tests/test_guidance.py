@@ -499,3 +499,41 @@ def test_a_viewpoint_path_dropped_on_the_way_gets_no_turn_at_speed() -> None:
     g.step(t, _state(t, pos, vel))
     assert g.counters.view_turns == 0 and not g._look
     assert g.goals.calls == 2
+
+
+@pytest.mark.parametrize("in_band", [True, False])
+def test_the_floor_is_no_cover_for_the_shelter_cost(in_band: bool) -> None:
+    # A mapped floor lies 1.2-1.4 m below the band, inside the tactical shelter band [μ6, μ7]:
+    # counted as cover it would make κ near its minimum everywhere. Only the wall at x = 0
+    # (every height) is cover with cover_in_band_only, so κ is 1 in the middle of the room and
+    # below 1 near the wall; the MPC's r_O is the wall's, not the floor's.
+    import dataclasses
+
+    from tacflight.planning.cost import weighing
+
+    cfg = load_config("tactical-greedy")
+    cfg = dataclasses.replace(cfg, guidance=dataclasses.replace(
+        cfg.guidance, cover_in_band_only=in_band))
+    g = Guidance(cfg, BOUNDS, HOME, goal_source=_FixedGoals([np.array([4.0, 2.0, 1.2])]))
+    grid = g.map.grid
+    centres = grid.center_of(np.argwhere(np.ones(g.map.shape, dtype=bool)))
+    states = np.full(len(centres), 1, dtype=np.uint8)  # all seen free...
+    states[(centres[:, 2] < 0.0) | (centres[:, 0] < 0.0)] = OCCUPIED  # ...but floor, west wall
+    g.restore(states.reshape(g.map.shape), Phase.EXPLORE)
+    g.step(50.0, _state(50.0, HOME))
+    graph = g.planner.graph
+    mid = grid.index_of(np.array([[4.0, 2.0, 1.2]]))
+    near = grid.index_of(np.array([[1.3, 2.0, 1.2]]))  # 1.4 m from the wall's centres
+    w_mid, w_near = graph.weight_np[graph.vertex_of_ijk(np.vstack([mid, near]))]
+    floor_d = float(g.map.distance_grid()[tuple(mid[0])])
+    assert 1.2 < floor_d < 1.5
+    r_o = g._obstacles.nearest_obstacle_point(np.array([[4.0, 2.0, 1.2]]))[0]
+    if in_band:
+        assert w_mid == 1.0
+        assert w_near < 0.7
+        assert r_o[0] < 0.0 and abs(r_o[2] - 1.2) < 0.2  # on the wall, at flight height
+    else:
+        assert w_mid == pytest.approx(float(weighing(
+            np.array([floor_d - g.params.planning_margin_m]), cfg.planning)[0]))
+        assert w_mid < 0.7
+        assert r_o[2] < 0.0  # on the floor

@@ -73,9 +73,12 @@ def traversable(distance_m: np.ndarray, params: PlanningParams, voxel_size_m: fl
     return np.asarray(distance_m) >= blocking_distance_m(params, voxel_size_m)
 
 
-def node_weights(distance_m: np.ndarray, params: PlanningParams, voxel_size_m: float) -> np.ndarray:
+def node_weights(distance_m: np.ndarray, params: PlanningParams, voxel_size_m: float,
+                 shelter_m: np.ndarray | None = None) -> np.ndarray:
     """Per-voxel factor of the cost of moving into a voxel: κ(d2) where traversable, +inf where
-    blocked. Same shape as ``distance_m``, float64."""
-    w = weighing(distance_m, params)
+    blocked. Same shape as ``distance_m``, float64. ``shelter_m``: the distance κ is taken of
+    (same shape; the distance to cover, :mod:`tacflight.mapping.cover`), if not ``distance_m``
+    itself; blocking always follows ``distance_m``."""
+    w = weighing(distance_m if shelter_m is None else shelter_m, params)
     w[~traversable(distance_m, params, voxel_size_m)] = np.inf
     return w

@@ -130,11 +130,15 @@ class VoxelGraph:
         return self.weight[vertex] == INF
 
     def update(
-        self, distance_m: np.ndarray, o_changed_flat: np.ndarray | None = None
+        self, distance_m: np.ndarray, o_changed_flat: np.ndarray | None = None,
+        shelter_m: np.ndarray | None = None,
     ) -> np.ndarray:
         """Bring the weights to a distance field; return the vertex ids whose weight changed.
 
         ``distance_m``: d2(r̂_p, O) (nx, ny, nz) [m] (``VoxelMap.distance_grid()``).
+        ``shelter_m``: the distance κ is taken of, if not ``distance_m`` (same shape; the
+        distance to cover, :class:`tacflight.mapping.cover.CoverField`, whose obstacles are a
+        subset of O, so the voxels of ``o_changed_flat`` bound its changes too).
         ``o_changed_flat``: the map's flat indices of the voxels that entered or left O since
         the last call (``MapUpdate.occupied_added`` and ``.occupied_removed``), or ``None`` to
         compare every voxel. With it only the box within :attr:`influence_m` of those voxels is
@@ -146,6 +150,11 @@ class VoxelGraph:
         if distance.shape != self.grid.shape:
             raise ValueError(
                 f"distance grid has shape {distance.shape}, the graph {self.grid.shape}"
+            )
+        shelter = None if shelter_m is None else np.asarray(shelter_m, dtype=np.float64)
+        if shelter is not None and shelter.shape != self.grid.shape:
+            raise ValueError(
+                f"shelter grid has shape {shelter.shape}, the graph {self.grid.shape}"
             )
         if o_changed_flat is None:
             lo = np.zeros(3, dtype=np.int64)
@@ -162,7 +171,8 @@ class VoxelGraph:
         psl = tuple(slice(int(a) + 1, int(b) + 1) for a, b in zip(lo, hi, strict=True))
         block = distance[sl]
         self.obstacle[sl] = block == 0.0
-        new = node_weights(block, self.params, self.grid.voxel_size_m)
+        new = node_weights(block, self.params, self.grid.voxel_size_m,
+                           None if shelter is None else shelter[sl])
         old = self._weight_3d[psl]
         diff = np.nonzero(new != old)
         if diff[0].size == 0:

@@ -138,15 +138,17 @@ class LpaStarPlanner:
     # Map changes
     # ----------------------------------------------------------------------------------------
 
-    def update_map(self, distance_m: np.ndarray, o_changed_flat: np.ndarray | None = None) -> int:
+    def update_map(self, distance_m: np.ndarray, o_changed_flat: np.ndarray | None = None,
+                   shelter_m: np.ndarray | None = None) -> int:
         """Take the map's distance field d2(·, O) (nx, ny, nz) [m] after a map update.
 
         ``o_changed_flat``: flat indices of the voxels that entered or left O in the update(s)
         since the last call (limits the comparison to their neighbourhood), or ``None`` to
-        compare every voxel. Returns the number of vertices whose weight changed; they are
-        repaired on the next :meth:`plan`.
+        compare every voxel. ``shelter_m``: the distance κ (5) is taken of, if not
+        ``distance_m`` (:meth:`VoxelGraph.update`). Returns the number of vertices whose weight
+        changed; they are repaired on the next :meth:`plan`.
         """
-        changed = self.graph.update(distance_m, o_changed_flat)
+        changed = self.graph.update(distance_m, o_changed_flat, shelter_m)
         if changed.size and self._root >= 0:
             self._pending.append(changed)
         return int(changed.size)
