@@ -46,7 +46,7 @@ def check_tour(world: World, path: np.ndarray, clearance_m: float, step_m: float
     assert steps.min() > 1e-6  # no repeated points
 
 
-@pytest.mark.parametrize("name", ["test_room", "office", "warehouse"])
+@pytest.mark.parametrize("name", ["test_room", "office", "warehouse", "hall"])
 def test_tour_is_clear_stepped_and_covers_the_world(name, office, office_poses):
     world = office if name == "office" else load_world(name)
     path = positions(office_poses) if name == "office" else flythrough_path(world)

@@ -13,7 +13,7 @@ from sitl.world import DEFAULT_WORLD, WORLDS_DIR, Box, World, load_world, world_
 from tacflight.mapping.grid import VoxelGrid
 from tacflight.params import MapParams
 
-BUNDLED = ("test_room", "office", "warehouse")
+BUNDLED = ("test_room", "office", "warehouse", "hall")
 
 
 def table(**over):
