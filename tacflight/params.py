@@ -588,13 +588,23 @@ class TrajectoryParams:
     (paper: "built from the map around the planned segment"). > ``collision_radius_m``.
     Default 1.0."""
 
-    osqp_eps_abs: float = 1e-4
-    """OSQP's absolute tolerance. > 0. Default 1e-4."""
-    osqp_eps_rel: float = 1e-4
-    """OSQP's relative tolerance. > 0. Default 1e-4."""
-    osqp_max_iter: int = 4000
-    """OSQP's iteration limit; reaching it raises ``MpcInfeasible``. Integer in [1, 10^6] (OSQP
-    takes a C int). Default 4000."""
+    osqp_eps_abs: float = 1e-3
+    """OSQP's absolute tolerance. > 0. Default 1e-3: every solution is re-simulated and its
+    constraints checked exactly before it is used, so OSQP's own certificate need not be
+    tight (``tacflight bench mpc --config tactical-greedy``, office tour, ~2,800 solves, with
+    ``osqp_max_iter`` 2000: a median 10 warm iterations against 15 at 1e-4, 39 infeasible
+    solves against 47, no constraint violation)."""
+    osqp_eps_rel: float = 1e-3
+    """OSQP's relative tolerance. > 0. Default 1e-3 (see ``osqp_eps_abs``)."""
+    osqp_max_iter: int = 2000
+    """OSQP's iteration limit; reaching it raises ``MpcInfeasible`` unless the last iterate
+    passes the exact check. Integer in [1, 10^6] (OSQP takes a C int). Default 2000: a bound
+    on the solve time for the real-time loop. An iteration costs 70-100 µs here, so the
+    worst solve takes 0.15-0.2 s (1.5-2 MPC periods) instead of 0.3-0.4 s at 4000; the 1 %
+    of bench solves that reach the limit were 0.1 s at the 99th percentile with 2000 and
+    1e-3, 0.22 s with 4000 and 1e-4 (a soak running beside the latter). 1000 fails hard
+    braking solves under a 0.3 s tracking lag that converge at 1,600-2,000 iterations. An
+    iteration count, not OSQP's time limit, so lockstep missions stay reproducible."""
     weight_update_tolerance: float = 0.1
     """The time-varying weights of (20)-(23) (g_barrier⁻¹ and the blend of (22)) are evaluated
     every solve, but handed to OSQP (which then refactors its KKT matrix) only when one of them
