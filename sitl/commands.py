@@ -3,9 +3,9 @@
 ``tacflight sim [--world PATH] [--preset NAME|PATH] [--seed N] [--json PATH] [--plot PATH]
 [--max-sim-time S] [--planner tactical|frontier] [--save-map PATH]`` flies one mission
 (:func:`sitl.mission.run_mission`) on the bundled default world when no world is given, shows
-a progress bar on a terminal and prints the figures. ``tacflight sim --table`` flies both of
-the paper's presets and the nearest-frontier baseline on a world and prints Table I as
-markdown, the paper's figures beside ours.
+a progress bar on a terminal and prints the figures. ``tacflight sim --table [--jobs N]`` flies both
+of the paper's presets and the nearest-frontier baseline on a world (N at a time, each in its
+own process) and prints Table I as markdown, the paper's figures beside ours.
 """
 
 from __future__ import annotations
@@ -45,7 +45,7 @@ _ROWS = (
 )
 
 
-def _fly(args: argparse.Namespace, preset: str, planner: str) -> Any:
+def _fly(args: argparse.Namespace, preset: str, planner: str, show: bool = True) -> Any:
     from sitl.mission import progress_bar, run_mission
     from sitl.world import DEFAULT_WORLD, load_world
     from tacflight.params import load_config
@@ -53,7 +53,7 @@ def _fly(args: argparse.Namespace, preset: str, planner: str) -> Any:
     world_name = args.world or DEFAULT_WORLD
     world = load_world(world_name)
     config = load_config(preset)
-    bar = progress_bar()
+    bar = progress_bar() if show else None
     result = run_mission(world, config, world_name=str(world_name), preset_name=preset,
                          seed=args.seed, planner=planner, max_sim_time_s=args.max_sim_time,
                          progress=bar)
@@ -100,14 +100,37 @@ def table_markdown(runs: dict[str, dict[str, Any]]) -> str:
     return "\n".join(lines)
 
 
+TABLE_RUNS = (("tactical-greedy", "tactical-greedy", "tactical"),
+              ("reckless-systematic", "reckless-systematic", "tactical"),
+              ("frontier", FRONTIER_PRESET, "frontier"))
+"""The runs of ``--table``: (column, preset, planner)."""
+
+
+def _table_figures(job: tuple[argparse.Namespace, str, str]) -> dict[str, Any]:
+    """One ``--table`` run in a worker process: its figures (no progress bar)."""
+    args, preset, planner = job
+    return dict(_fly(args, preset, planner, show=False)[1].figures)
+
+
 def _run(args: argparse.Namespace) -> int:
+    if args.jobs < 1:
+        raise SystemExit(f"tacflight sim: --jobs must be >= 1, got {args.jobs}")
     if args.table:
         runs: dict[str, dict[str, Any]] = {}
-        for name, preset, planner in (("tactical-greedy", "tactical-greedy", "tactical"),
-                                      ("reckless-systematic", "reckless-systematic", "tactical"),
-                                      ("frontier", FRONTIER_PRESET, "frontier")):
-            _, result = _fly(args, preset, planner)
-            runs[name] = result.figures
+        if args.jobs == 1:
+            for name, preset, planner in TABLE_RUNS:
+                _, result = _fly(args, preset, planner)
+                runs[name] = result.figures
+        else:
+            # Each run in its own process: the figures are the same (lockstep, seeded), the
+            # wall times and real-time factors those of runs sharing the machine.
+            from concurrent.futures import ProcessPoolExecutor
+
+            with ProcessPoolExecutor(max_workers=min(args.jobs, len(TABLE_RUNS))) as pool:
+                jobs = [(args, preset, planner) for _, preset, planner in TABLE_RUNS]
+                for (name, _, _), figures in zip(TABLE_RUNS, pool.map(_table_figures, jobs),
+                                                 strict=True):
+                    runs[name] = figures
         print(table_markdown(runs))
         if args.json:
             _write_json(args.json, runs)
@@ -148,4 +171,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:  # type: ignore[ty
                           "baseline")
     sim.add_argument("--table", action="store_true",
                      help="fly both paper presets and the frontier baseline; print Table I")
+    sim.add_argument("--jobs", type=int, default=1,
+                     help="with --table, fly up to this many runs at once, each in its own "
+                          "process (1: one after the other, with a progress bar)")
     sim.set_defaults(func=_run)

@@ -67,3 +67,29 @@ def test_a_ceiling_above_the_flight_band_is_covered_from_viewpoints() -> None:
                                                                      view_goals=False))
     g = run_mission(tall_room(), no_views, max_sim_time_s=600.0).figures
     assert g["terminated"] == "covered" and g["coverage"] < 0.97
+
+
+@pytest.mark.slow
+def test_table_runs_in_worker_processes_give_the_same_figures(tmp_path, capsys) -> None:
+    # `tacflight sim --table --jobs 3` flies the three runs in their own processes: the same
+    # figures as one after the other (wall times aside), and Table I printed from them.
+    from tacflight.cli import main
+
+    out = {}
+    for jobs in (1, 3):
+        path = tmp_path / f"table{jobs}.json"
+        assert main(["sim", "--table", "--jobs", str(jobs), "--world", "test_room",
+                     "--max-sim-time", "6", "--json", str(path)]) == 0
+        printed = capsys.readouterr().out
+        assert printed.count("| Coverage [-] |") == 1
+        runs = json.loads(path.read_text())
+        assert list(runs) == ["tactical-greedy", "reckless-systematic", "frontier"]
+        for figures in runs.values():
+            for key in WALL_KEYS:
+                figures.pop(key)
+        out[jobs] = runs
+    assert out[1] == out[3]
+    assert [f["preset"] for f in out[3].values()] == ["tactical-greedy", "reckless-systematic",
+                                                      "reckless-systematic"]
+    with pytest.raises(SystemExit, match="--jobs"):
+        main(["sim", "--table", "--jobs", "0"])
