@@ -1061,8 +1061,9 @@ BLIND_STEP_M = 0.25
 class _SeenObstacles:
     """The obstacle query the MPC sees: the map snapshot's O, plus (for the collision
     constraints (17) only) the unexplored voxels above the flight band (``guidance.
-    unseen_above_band_is_obstacle``); r_O and d2(·, O) of the tactical terms are the cover's
-    (``guidance.cover_in_band_only``), or O's when ``cover`` is None."""
+    unseen_above_band_is_obstacle``); r_O of the blend (22) is the cover's nearest point
+    (``guidance.cover_in_band_only``; O's when ``cover`` is None), d2(·, O) of the distance
+    bands (24)-(26) stays O's (see that parameter)."""
 
     def __init__(self, snapshot: VoxelMap, layers: np.ndarray,
                  cover: CoverView | None = None) -> None:
@@ -1083,7 +1084,7 @@ class _SeenObstacles:
         return self._shelter.nearest_obstacle_point(points_m)
 
     def obstacle_distance(self, points_m: np.ndarray) -> np.ndarray:
-        return self._shelter.obstacle_distance(points_m)
+        return self._map.obstacle_distance(points_m)
 
 
 def _direction_of(state: VehicleState) -> np.ndarray:

@@ -882,14 +882,18 @@ class GuidanceParams:
     > 0. Default 1.0."""
 
     cover_in_band_only: bool = True
-    """Cover, for the shelter terms (κ of (3)/(5) in the path cost, r_O of (22) and the
-    distance bands of (24)-(26) in the MPC), is the part of O whose voxel centres lie in the
-    flight band (walls, furniture, pillars at the heights flown), not the floor or the ceiling
+    """Cover, for the shelter terms (κ of (3)/(5) in the path cost and r_O of (22) in the
+    MPC), is the part of O whose voxel centres lie in the flight band (walls, furniture,
+    pillars at the heights flown), not the floor or the ceiling
     (:mod:`tacflight.mapping.cover`). Addition: the paper measures these terms to all of O; at
     1.2 m above a mapped floor every voxel of the band is then 1.2-1.4 m from O, inside the
     shelter band [μ6, μ7], κ is near its minimum everywhere and nothing pulls a path toward a
-    wall. False: all of O, as the paper. Collision avoidance always uses all of O. Default
-    true."""
+    wall. False: all of O, as the paper. Collision avoidance always uses all of O, and so do
+    the MPC's distance bands (24)-(26): measured to cover, open floor counted as "open"
+    (beyond μ16), the tactical preset accelerated there to its 1.5 m/s limit (1.76 m/s flown,
+    with the tracker's lag) and hit a pillar it passed at that speed (soak, generated world
+    4); with the floor counted the bands never call a flight-height point open indoors, and
+    the vehicle keeps the path clock's speed the soaks have validated. Default true."""
 
     planning_margin_m: float = 0.15
     """Extra clearance [m] the guidance asks of the planner on top of

@@ -503,10 +503,11 @@ def test_a_viewpoint_path_dropped_on_the_way_gets_no_turn_at_speed() -> None:
 
 @pytest.mark.parametrize("in_band", [True, False])
 def test_the_floor_is_no_cover_for_the_shelter_cost(in_band: bool) -> None:
-    # A mapped floor lies 1.2-1.4 m below the band, inside the tactical shelter band [μ6, μ7]:
-    # counted as cover it would make κ near its minimum everywhere. Only the wall at x = 0
-    # (every height) is cover with cover_in_band_only, so κ is 1 in the middle of the room and
-    # below 1 near the wall; the MPC's r_O is the wall's, not the floor's.
+    # A mapped floor 1 m below a vehicle in the band lies inside the tactical shelter band
+    # [μ6, μ7]: counted as cover it draws every path down to it, whatever the walls. Only the
+    # wall at x = 0 (every height) is cover with cover_in_band_only, so κ is 1 in the middle
+    # of the room and near its minimum 0.8 m from the wall; the MPC's r_O is the wall's, not
+    # the floor's.
     import dataclasses
 
     from tacflight.planning.cost import weighing
@@ -522,16 +523,20 @@ def test_the_floor_is_no_cover_for_the_shelter_cost(in_band: bool) -> None:
     g.restore(states.reshape(g.map.shape), Phase.EXPLORE)
     g.step(50.0, _state(50.0, HOME))
     graph = g.planner.graph
-    mid = grid.index_of(np.array([[4.0, 2.0, 1.2]]))
-    near = grid.index_of(np.array([[1.3, 2.0, 1.2]]))  # 1.4 m from the wall's centres
+    mid = grid.index_of(np.array([[4.0, 2.0, 0.9]]))
+    near = grid.index_of(np.array([[0.7, 2.0, 0.9]]))  # 0.8 m from the wall's centres
     w_mid, w_near = graph.weight_np[graph.vertex_of_ijk(np.vstack([mid, near]))]
     floor_d = float(g.map.distance_grid()[tuple(mid[0])])
-    assert 1.2 < floor_d < 1.5
-    r_o = g._obstacles.nearest_obstacle_point(np.array([[4.0, 2.0, 1.2]]))[0]
+    assert floor_d == pytest.approx(1.0)
+    r_o = g._obstacles.nearest_obstacle_point(np.array([[4.0, 2.0, 0.9]]))[0]
+    # The MPC's distance bands (24)-(26) keep all of O: the floor.
+    assert g._obstacles.obstacle_distance(np.array([[4.0, 2.0, 0.9]]))[0] == pytest.approx(
+        float(g.map.obstacle_distance(np.array([[4.0, 2.0, 0.9]]))[0]))
+    assert g._obstacles.obstacle_distance(np.array([[4.0, 2.0, 0.9]]))[0] < 1.5
     if in_band:
         assert w_mid == 1.0
-        assert w_near < 0.7
-        assert r_o[0] < 0.0 and abs(r_o[2] - 1.2) < 0.2  # on the wall, at flight height
+        assert w_near == pytest.approx(cfg.planning.shelter_cost_min)
+        assert r_o[0] < 0.0 and abs(r_o[2] - 0.9) < 0.2  # on the wall, at flight height
     else:
         assert w_mid == pytest.approx(float(weighing(
             np.array([floor_d - g.params.planning_margin_m]), cfg.planning)[0]))
