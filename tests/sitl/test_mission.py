@@ -43,11 +43,12 @@ def test_unknown_planner_is_an_error() -> None:
 
 
 def tall_room():
-    """An 8 x 6 m room with a 4.2 m ceiling, more than 2 m above the flight band (home 1.2 m,
-    band up to 2.2 m), and a cupboard against one wall."""
+    """An 8 x 6 m room with a 6 m ceiling, 3.8 m above the flight band (home 1.2 m, band up to
+    2.2 m), and a cupboard against one wall. (A 4.2 m or 5 m ceiling is seen from the band
+    well enough for Algorithm 1 alone: 0.998 and 0.990.)"""
     from sitl.world import Box, World
 
-    return World(name="tall-room", bounds_min_m=(0.0, 0.0, 0.0), bounds_max_m=(8.0, 6.0, 4.2),
+    return World(name="tall-room", bounds_min_m=(0.0, 0.0, 0.0), bounds_max_m=(8.0, 6.0, 6.0),
                  start_m=(1.5, 3.0, 1.2), boxes=(Box((5.0, 0.0, 0.0), (6.0, 1.0, 2.0)),))
 
 
