@@ -72,19 +72,16 @@ class CoverField:
         self._field = DistanceField((grid.shape[0], grid.shape[1], self.k1 - self.k0),
                                     grid.voxel_size_m)
         self._occupied = np.zeros(self._field.shape, dtype=bool)
-        self._map_version = -1
         self._full: tuple[int, np.ndarray] | None = None
         self.version = 0
         """Incremented by every sync that changed the cover."""
 
     def sync(self, voxel_map: VoxelMap) -> bool:
-        """Bring the field up to ``voxel_map`` (same grid); returns whether the cover changed."""
+        """Bring the field up to ``voxel_map`` (same grid; any map, not only the last one: the
+        slab is compared voxel by voxel, 0.1-0.3 ms); returns whether the cover changed."""
         if voxel_map.grid.shape != self.grid.shape:
             raise ValueError(
                 f"map grid {voxel_map.grid.shape} is not the cover's {self.grid.shape}")
-        if voxel_map.version == self._map_version:
-            return False
-        self._map_version = voxel_map.version
         now = voxel_map.state[:, :, self.k0:self.k1] == OCCUPIED
         changed = np.flatnonzero(now != self._occupied)
         if changed.size == 0:

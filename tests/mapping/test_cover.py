@@ -99,3 +99,17 @@ def test_bad_layers_and_grids_are_refused() -> None:
                                bounds_max_m=(1.0, 1.0, 1.0)))
     with pytest.raises(ValueError, match="not the cover's"):
         CoverField(vm.grid, 0, 3).sync(other)
+
+
+def test_sync_follows_another_map_of_the_same_version() -> None:
+    # Two maps with the same version counter but different obstacles: the cover follows
+    # whichever it is synced to.
+    a, b = make_map(), make_map()
+    a.set_state(np.array([[2, 2, 4]]), OCCUPIED)
+    b.set_state(np.array([[12, 9, 4]]), OCCUPIED)
+    assert a.version == b.version
+    cover = CoverField(a.grid, 3, 6)
+    cover.sync(a)
+    np.testing.assert_allclose(cover.distance_grid()[:, :, 3:6], brute(a, 3, 6), rtol=1e-12)
+    assert cover.sync(b)
+    np.testing.assert_allclose(cover.distance_grid()[:, :, 3:6], brute(b, 3, 6), rtol=1e-12)
