@@ -25,6 +25,14 @@ def _state(t: float, pos: np.ndarray, vel: np.ndarray | None = None,
                         quat_from_euler(0.0, 0.0, yaw), np.zeros(3), np.zeros(3))
 
 
+def _tactical(**guidance: object):
+    """The tactical-greedy config with the given guidance parameters changed."""
+    import dataclasses
+
+    cfg = load_config("tactical-greedy")
+    return dataclasses.replace(cfg, guidance=dataclasses.replace(cfg.guidance, **guidance))
+
+
 def _guidance(**goal_source: object) -> Guidance:
     cfg = load_config("tactical-greedy")
     return Guidance(cfg, BOUNDS, HOME, **goal_source)  # type: ignore[arg-type]
@@ -345,9 +353,7 @@ def test_unseen_space_above_the_band_keeps_the_vehicle_a_clearance_below_it() ->
 def test_unseen_space_above_the_band_can_be_turned_off() -> None:
     import dataclasses
 
-    cfg = load_config("tactical-greedy")
-    cfg = dataclasses.replace(cfg, guidance=dataclasses.replace(
-        cfg.guidance, unseen_above_band_is_obstacle=False))
+    cfg = _tactical(unseen_above_band_is_obstacle=False)
     g = Guidance(cfg, BOUNDS, HOME)
     top, below, _ = _band_top_weights(g, (20, 12))
     assert math.isfinite(top) and math.isfinite(below)
@@ -375,11 +381,7 @@ def test_the_vehicle_stops_short_of_unseen_space_looks_around_then_creeps(stop: 
     # goal at x = 5.5 m: the vehicle stops the MPC's collision radius short of the unseen
     # space, stands, turns on the spot, stops again and then creeps on at the creep speed.
     # Without the rule it flies into the unseen space at speed.
-    import dataclasses
-
-    cfg = load_config("tactical-greedy")
-    cfg = dataclasses.replace(cfg, guidance=dataclasses.replace(
-        cfg.guidance, stop_short_of_unseen=stop))
+    cfg = _tactical(stop_short_of_unseen=stop)
     g = Guidance(cfg, BOUNDS, HOME, goal_source=_FixedGoals([np.array([5.5, 1.5, 1.2])]))
     edge = 3.0
     _see_free(g, x_max=edge)
@@ -508,13 +510,9 @@ def test_the_floor_is_no_cover_for_the_shelter_cost(in_band: bool) -> None:
     # wall at x = 0 (every height) is cover with cover_in_band_only, so κ is 1 in the middle
     # of the room and near its minimum 0.8 m from the wall; the MPC's r_O is the wall's, not
     # the floor's.
-    import dataclasses
-
     from tacflight.planning.cost import weighing
 
-    cfg = load_config("tactical-greedy")
-    cfg = dataclasses.replace(cfg, guidance=dataclasses.replace(
-        cfg.guidance, cover_in_band_only=in_band))
+    cfg = _tactical(cover_in_band_only=in_band)
     g = Guidance(cfg, BOUNDS, HOME, goal_source=_FixedGoals([np.array([4.0, 2.0, 1.2])]))
     grid = g.map.grid
     centres = grid.center_of(np.argwhere(np.ones(g.map.shape, dtype=bool)))
@@ -528,11 +526,12 @@ def test_the_floor_is_no_cover_for_the_shelter_cost(in_band: bool) -> None:
     w_mid, w_near = graph.weight_np[graph.vertex_of_ijk(np.vstack([mid, near]))]
     floor_d = float(g.map.distance_grid()[tuple(mid[0])])
     assert floor_d == pytest.approx(1.0)
-    r_o = g._obstacles.nearest_obstacle_point(np.array([[4.0, 2.0, 0.9]]))[0]
+    point = np.array([[4.0, 2.0, 0.9]])
+    r_o = g._obstacles.nearest_obstacle_point(point)[0]
     # The MPC's distance bands (24)-(26) keep all of O: the floor.
-    assert g._obstacles.obstacle_distance(np.array([[4.0, 2.0, 0.9]]))[0] == pytest.approx(
-        float(g.map.obstacle_distance(np.array([[4.0, 2.0, 0.9]]))[0]))
-    assert g._obstacles.obstacle_distance(np.array([[4.0, 2.0, 0.9]]))[0] < 1.5
+    d_bands = g._obstacles.obstacle_distance(point)[0]
+    assert d_bands == pytest.approx(float(g.map.obstacle_distance(point)[0]))
+    assert d_bands < 1.5
     if in_band:
         assert w_mid == 1.0
         assert w_near == pytest.approx(cfg.planning.shelter_cost_min)

@@ -22,7 +22,7 @@ from tacflight.mapping.voxel_map import OCCUPIED, VoxelMap
 
 
 class CoverView:
-    """A frozen cover field: the nearest cover voxel and the distance to it, for points.
+    """A frozen cover field: the nearest cover voxel of points (r_O of (22)).
 
     Made by :meth:`CoverField.view`; the arrays are never written after that."""
 
@@ -46,13 +46,6 @@ class CoverView:
         out = self.grid.center_of(local)
         out[flat < 0] = np.nan
         return out
-
-    def obstacle_distance(self, points_m: np.ndarray) -> np.ndarray:
-        """Distance (N,) [m] from each point (N, 3) to :meth:`nearest_obstacle_point`; +inf
-        when there is no cover."""
-        points = np.asarray(points_m, dtype=float).reshape(-1, 3)
-        d = np.linalg.norm(points - self.nearest_obstacle_point(points), axis=1)
-        return np.where(np.isnan(d), np.inf, d)
 
 
 class CoverField:

@@ -46,7 +46,7 @@ def test_cover_excludes_floor_and_ceiling() -> None:
     # To all of O the floor is nearest (4 layers down); to cover, the wall (10 voxels west).
     assert vm.obstacle_distance(point)[0] == pytest.approx(4 * VOXEL)
     view = cover.view()
-    assert view.obstacle_distance(point)[0] == pytest.approx(10 * VOXEL)
+    assert np.linalg.norm(view.nearest_obstacle_point(point) - point) == pytest.approx(10 * VOXEL)
     np.testing.assert_allclose(view.nearest_obstacle_point(point),
                                vm.grid.center_of(np.array([[0, 5, 4]])))
     full = cover.distance_grid()
@@ -80,13 +80,13 @@ def test_view_is_frozen_and_clamps_points_to_the_slab() -> None:
     above = vm.grid.center_of(np.array([[4, 4, 9]]))  # above the slab: uses layer 5
     np.testing.assert_allclose(view.nearest_obstacle_point(above),
                                vm.grid.center_of(np.array([[4, 4, 4]])))
-    assert view.obstacle_distance(above)[0] == pytest.approx(5 * VOXEL)
+    assert np.linalg.norm(view.nearest_obstacle_point(above) - above) == pytest.approx(5 * VOXEL)
     vm.set_state(np.array([[4, 4, 4]]), FREE)
     assert cover.sync(vm)
-    assert np.isinf(cover.view().obstacle_distance(above)[0])
     assert np.isnan(cover.view().nearest_obstacle_point(above)).all()
     # The earlier view still answers for the map it was taken of.
-    assert view.obstacle_distance(above)[0] == pytest.approx(5 * VOXEL)
+    np.testing.assert_allclose(view.nearest_obstacle_point(above),
+                               vm.grid.center_of(np.array([[4, 4, 4]])))
 
 
 def test_bad_layers_and_grids_are_refused() -> None:
