@@ -191,10 +191,10 @@ def run_mission(
 
 
 def _goal_figures(goals: Any) -> dict[str, int]:
-    """What the goal source did: goals chosen, viewpoint goals among them, boxes retired and
-    the voxels given up (those a source has)."""
-    out = {name: int(getattr(goals, name)) for name in
-           ("goals_selected", "viewpoint_goals", "boxes_retired") if hasattr(goals, name)}
+    """What the goal source did: goals chosen, viewpoint goals among them, viewpoints not
+    taken (too little to see), boxes retired and the voxels given up (those a source has)."""
+    names = ("goals_selected", "viewpoint_goals", "views_rejected", "boxes_retired")
+    out = {name: int(getattr(goals, name)) for name in names if hasattr(goals, name)}
     retired = getattr(goals, "retired", None)
     if retired is not None:
         out["retired_voxels"] = int(np.count_nonzero(retired))

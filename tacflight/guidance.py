@@ -1190,4 +1190,7 @@ def _view_cone(config: Config) -> ViewCone | None:
     if not gp.view_goals:
         return None
     half = math.radians(cam.vfov_deg) / 2.0 * gp.view_fov_fraction
-    return ViewCone(slope=math.tan(half), range_m=cam.max_range_m * gp.view_fov_fraction)
+    return ViewCone(slope=math.tan(half), range_m=cam.max_range_m * gp.view_fov_fraction,
+                    width_slope=math.tan(math.radians(cam.hfov_deg) / 2.0),
+                    height_slope=math.tan(math.radians(cam.vfov_deg) / 2.0),
+                    sight_range_m=cam.max_range_m)

@@ -56,9 +56,20 @@ considered only once every accessible partition is covered (Algorithm 1 as the p
 comes first; what can only be seen is the tail of the mission), then count in the coverage
 criterion; one attempt on a viewpoint that shows nothing new retires the partition (a second
 try from the same viewpoint would show the same). A partition with no viewpoint stays
-inaccessible. Without this, measured on generated worlds with ceilings of 3.7-4 m (flight
-band up to 2.2 m): missions ended "covered" at 0.92-0.95 of the observable voxels, the rest
-along the ceiling, in partitions no reachable voxel touched.
+inaccessible. Without viewpoints, measured on generated worlds with ceilings of 3.7-4 m
+(flight band up to 2.2 m): missions ended "covered" at 0.92-0.95 of the observable voxels, the
+rest along the ceiling, in partitions no reachable voxel touched.
+
+A viewpoint is taken only if the camera would see enough from it: its rays are cast from the
+viewpoint, facing the target, through the map (unexplored voxels count as transparent, a ray
+ends at the first occupied one; :func:`visible_unexplored`), and they must reach at least
+(1 - μ1) n of the partition's unexplored voxels, the amount by which the partition is
+sufficiently unexplored; otherwise the partition stays inaccessible. A line of sight to the
+target alone is no test of that: a partition that a solid cuts through keeps its unmapped
+interior for ever, and a target on an unmapped patch of its surface, or beside it, is in
+sight. Measured on the bundled hall (seed 0), before → after: tactical 476 → 347 s, reckless
+559 → 426 s to coverage (0.9985 and 0.9997 of the observable voxels); before, the last 220 s
+of the reckless mission went on 18 viewpoint goals for 0.0007 of coverage.
 
 Termination with unobservable volumes (:class:`GoalSelector`): a reachable voxel may never be
 mapped (seen only at grazing angles, or behind what the camera cannot resolve), so a
@@ -135,6 +146,9 @@ class GoalChoice:
     viewpoint: bool = False
     """Whether ``goal_enu_m`` is a viewpoint of a partition no reachable voxel touches (then
     ``goal_voxel`` is the target seen from there, not the goal point's voxel)."""
+    view_estimate: int = -1
+    """For a viewpoint: how many of the partition's unexplored voxels the camera would see
+    from there (:func:`visible_unexplored`); -1 otherwise."""
 
 
 @dataclass(frozen=True)
@@ -149,10 +163,21 @@ class ViewCone:
     range_m: float
     min_horizontal_m: float = 0.5
     ring_m: float = 1.0
+    width_slope: float = 1.0
+    """The tangent of the camera's half horizontal field of view (1: 90 degrees), for the
+    estimate of what a viewpoint shows (:func:`visible_unexplored`)."""
+    height_slope: float | None = None
+    """The tangent of the camera's half vertical field of view for that estimate; None:
+    ``slope``. The cone places the target inside the image; the camera sees all of it."""
+    sight_range_m: float | None = None
+    """The camera's range [m] for that estimate; None: ``range_m``."""
 
     def __post_init__(self) -> None:
-        for name in ("slope", "range_m", "min_horizontal_m", "ring_m"):
+        for name in ("slope", "range_m", "min_horizontal_m", "ring_m", "width_slope",
+                     "height_slope", "sight_range_m"):
             value = getattr(self, name)
+            if value is None and name in ("height_slope", "sight_range_m"):
+                continue
             if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
                 raise ValueError(f"ViewCone.{name} must be a finite number > 0, got {value!r}")
         if self.min_horizontal_m >= self.range_m:
@@ -369,6 +394,53 @@ def find_viewpoint(
     return None if first < 0 else reachable_ijk[order[first]].copy()
 
 
+VIEW_RAYS = (32, 24)
+"""Rays (across, up) of the estimate of what a viewpoint shows (:func:`visible_unexplored`)."""
+
+
+def visible_unexplored(
+    view: ViewCone,
+    eye_ijk: np.ndarray,
+    target_ijk: np.ndarray,
+    unexplored: np.ndarray,
+    occupied: np.ndarray,
+    voxel_m: float,
+    rays: tuple[int, int] = VIEW_RAYS,
+) -> np.ndarray:
+    """The voxels of ``unexplored`` a level camera at the centre of ``eye_ijk``, turned to face
+    ``target_ijk``, would see: (K,) flat indices (C order), sorted, unique.
+
+    The camera's field of view (``view.width_slope`` across, ``view.height_slope`` up and
+    down, out to ``view.sight_range_m``) is swept with ``rays`` = (across, up) rays, each
+    sampled at half a voxel; a ray ends at the first voxel of ``occupied`` or at the grid's
+    edge, and unexplored voxels count as transparent (they may be free), as next-best-view
+    planners estimate a view's gain. The eye's own voxel is not counted. An estimate, not a
+    promise: an unmapped patch of a solid's surface lets the rays into its interior.
+    """
+    shape = np.asarray(unexplored.shape)
+    eye = np.asarray(eye_ijk, dtype=float).reshape(3) + 0.5
+    d = np.asarray(target_ijk, dtype=float).reshape(3) + 0.5 - eye
+    yaw = math.atan2(d[1], d[0])
+    az = yaw + np.linspace(-1.0, 1.0, rays[0]) * math.atan(view.width_slope)
+    height = view.slope if view.height_slope is None else view.height_slope
+    reach = view.range_m if view.sight_range_m is None else view.sight_range_m
+    el = np.linspace(-1.0, 1.0, rays[1]) * math.atan(height)
+    a, e = np.meshgrid(az, el, indexing="ij")
+    dirs = np.stack([np.cos(e) * np.cos(a), np.cos(e) * np.sin(a), np.sin(e)],
+                    axis=-1).reshape(-1, 3)
+    t = np.arange(0.5, reach / voxel_m + 1e-9, 0.5)
+    cells = np.floor(eye + t[None, :, None] * dirs[:, None, :]).astype(np.int64)  # (R, S, 3)
+    inside = ((cells >= 0) & (cells < shape)).all(axis=2)
+    cells = np.where(inside[..., None], cells, 0)
+    i, j, k = cells[..., 0], cells[..., 1], cells[..., 2]
+    stop = occupied[i, j, k] | ~inside
+    seen = ~np.logical_or.accumulate(stop, axis=1) & unexplored[i, j, k]
+    own = (cells == np.floor(eye).astype(np.int64)).all(axis=2)
+    flat = np.ravel_multi_index((i[seen & ~own], j[seen & ~own], k[seen & ~own]),
+                                unexplored.shape)
+    return np.unique(flat)
+
+
 def view_target(part: Partition, index: int, unexplored: np.ndarray) -> np.ndarray | None:
     """The target of partition ``index``: its voxel in ``unexplored`` (unexplored and not
     retired) nearest its barycenter, (3,), or None if it has none."""
@@ -445,6 +517,8 @@ class GoalSelector:
         self.view = view
         self.viewpoint_goals = 0
         """Goals that were viewpoints of partitions out of the planner's reach."""
+        self.views_rejected = 0
+        """Viewpoints found but not taken: the camera would see too little from them."""
         self.retired = np.zeros(grid.shape, dtype=bool)
         """Voxels given up as unobservable (counted as explored by Algorithms 1 and 2)."""
         self.stalls: dict[tuple[int, ...], int] = {}
@@ -514,7 +588,7 @@ class GoalSelector:
         done = explored | self.retired
         part = self.partition(voxel_map)
         accessible = box_sums(reachable & ~done, part.lo, part.hi) > 0
-        views: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        views: dict[int, tuple[np.ndarray, np.ndarray, int]] = {}
         if self.view is not None and is_covered(part, accessible, self.params):
             # What the planner can reach is covered: now what can only be seen.
             views = self._viewable(part, accessible, voxel_map, _Stands(reachable, self.grid),
@@ -529,11 +603,12 @@ class GoalSelector:
             return None
         index, i_prox, i_max, x, contained = chosen
         if index in views:
-            target, viewpoint = views[index]
+            target, viewpoint, view_estimate = views[index]
             goal = self.grid.center_of(viewpoint)
             goal_ijk, snapped = target, True
             self.viewpoint_goals += 1
         else:
+            view_estimate = -1
             goal, goal_ijk, snapped = goal_in_partition(part, index, reachable, done)
         choice = GoalChoice(
             goal_enu_m=goal,
@@ -548,6 +623,7 @@ class GoalSelector:
             snapped=snapped,
             partition=part,
             viewpoint=index in views,
+            view_estimate=view_estimate,
         )
         self.goals_selected += 1
         _, explored_now, _ = voxel_map.box_counts(choice.box_lo, choice.box_hi)
@@ -559,16 +635,19 @@ class GoalSelector:
 
     def _viewable(self, part: Partition, reached: np.ndarray, voxel_map: VoxelMap,
                   stands: _Stands, position_m: np.ndarray
-                  ) -> dict[int, tuple[np.ndarray, np.ndarray]]:
-        """{partition index: (target voxel, viewpoint voxel)} for the sufficiently unexplored
-        partitions without a reachable voxel that have a viewpoint (module docstring)."""
+                  ) -> dict[int, tuple[np.ndarray, np.ndarray, int]]:
+        """{partition index: (target voxel, viewpoint voxel, estimate)} for the sufficiently
+        unexplored partitions without a reachable voxel that have a viewpoint from which the
+        camera would see at least (1 - μ1) n of their unexplored voxels (module docstring;
+        the estimate is that number, :func:`visible_unexplored` within the box)."""
         assert self.view is not None
-        out: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        out: dict[int, tuple[np.ndarray, np.ndarray, int]] = {}
         todo = np.flatnonzero(sufficiently_unexplored(part, self.params) & ~reached)
         if todo.size == 0 or stands.all.size == 0:
             return out
         unexplored = ~(np.asarray(voxel_map.explored) | self.retired)
         occupied = np.asarray(voxel_map.occupied)
+        need = (1.0 - self.params.coverage_ratio) * part.total
         for i in todo:
             target = view_target(part, int(i), unexplored)
             if target is None:
@@ -576,8 +655,16 @@ class GoalSelector:
             cells, centres = stands.for_target(target)
             viewpoint = find_viewpoint(self.view, target, cells, centres, occupied,
                                        self.grid.origin, self.grid.voxel_size_m, position_m)
-            if viewpoint is not None:
-                out[int(i)] = (target, viewpoint)
+            if viewpoint is None:
+                continue
+            seen = visible_unexplored(self.view, viewpoint, target, unexplored, occupied,
+                                      self.grid.voxel_size_m)
+            ijk = np.stack(np.unravel_index(seen, unexplored.shape), axis=-1)
+            in_box = int(np.count_nonzero(((ijk >= part.lo[i]) & (ijk < part.hi[i])).all(axis=1)))
+            if in_box >= max(self.params.min_progress_voxels, need[i]):
+                out[int(i)] = (target, viewpoint, in_box)
+            else:
+                self.views_rejected += 1
         return out
 
     def _end_attempt(self, voxel_map: VoxelMap, position_m: np.ndarray) -> None:

@@ -23,6 +23,7 @@ from tacflight.exploration.goal_selection import (
     blend_point,
     first_in_sight,
     line_of_sight,
+    visible_unexplored,
 )
 from tacflight.mapping import FREE, OCCUPIED, VoxelMap
 from tacflight.params import ExplorationParams, MapParams, PlanningParams
@@ -475,7 +476,9 @@ def test_viewed_partitions_that_stay_unseen_are_retired_and_the_loop_terminates(
 
 @pytest.mark.parametrize(("kwargs", "name"), [
     ({"slope": 0.0}, "slope"), ({"range_m": float("nan")}, "range_m"),
-    ({"min_horizontal_m": 7.0}, "min_horizontal_m"), ({"ring_m": -1.0}, "ring_m")])
+    ({"min_horizontal_m": 7.0}, "min_horizontal_m"), ({"ring_m": -1.0}, "ring_m"),
+    ({"width_slope": 0.0}, "width_slope"), ({"height_slope": float("inf")}, "height_slope"),
+    ({"sight_range_m": -2.0}, "sight_range_m")])
 def test_bad_view_cone_names_the_field(kwargs: dict, name: str) -> None:
     base = {"slope": 0.5, "range_m": 6.0}
     with pytest.raises(ValueError, match=name):
@@ -491,3 +494,88 @@ def test_reachable_partitions_come_before_viewable_ones() -> None:
     choice = selector.select(vm, np.array([1.0, 2.0, 1.0]), np.zeros(3), trav)
     assert choice is not None and not choice.viewpoint
     assert trav[tuple(choice.goal_voxel)] and choice.goal_voxel[0] >= 24
+
+
+# --------------------------------------------------------------------------------------------
+# What a viewpoint would show (visible_unexplored) and the viewpoints not worth a flight
+# --------------------------------------------------------------------------------------------
+
+WIDE_CONE = ViewCone(slope=0.5, range_m=4.0, width_slope=1.0, height_slope=0.5)
+
+
+def _centres_seen(seen: np.ndarray, shape: tuple[int, int, int]) -> np.ndarray:
+    return np.stack(np.unravel_index(seen, shape), axis=-1) + 0.5
+
+
+def test_the_view_estimate_is_the_field_of_view_up_to_the_first_occupied_voxel() -> None:
+    shape = (48, 48, 16)
+    unexplored = np.ones(shape, dtype=bool)
+    occupied = np.zeros(shape, dtype=bool)
+    eye = np.array([24, 24, 8])
+    reach = WIDE_CONE.range_m / VOXEL  # 16 voxels
+    for target, axis in ((np.array([40, 24, 8]), 0), (np.array([24, 3, 9]), 1)):
+        seen = visible_unexplored(WIDE_CONE, eye, target, unexplored, occupied, VOXEL)
+        assert len(seen) > 500 and np.all(np.diff(seen) > 0)
+        d = _centres_seen(seen, shape) - (eye + 0.5)
+        forward = d[:, axis] * np.sign(target[axis] - eye[axis])
+        across = d[:, 1 - axis]
+        slack = 1.5  # a sample lies anywhere in its voxel: a voxel and a half of angle slack
+        assert np.all(forward > 0)  # nothing behind the camera
+        assert np.all(np.abs(across) <= WIDE_CONE.width_slope * forward + slack)
+        assert np.all(np.abs(d[:, 2]) <= 0.5 * np.hypot(d[:, 0], d[:, 1]) + slack)
+        assert np.all(np.linalg.norm(d, axis=1) <= reach + slack)
+        assert tuple(eye) not in {tuple(v) for v in (d + eye + 0.5 - 0.5).astype(int)}
+    # Explored voxels are not counted but seen through; an occupied wall ends every ray.
+    seen_open = visible_unexplored(WIDE_CONE, eye, np.array([40, 24, 8]), unexplored, occupied,
+                                   VOXEL)
+    mapped = unexplored.copy()
+    mapped[25:30] = False
+    seen_mapped = visible_unexplored(WIDE_CONE, eye, np.array([40, 24, 8]), mapped, occupied,
+                                     VOXEL)
+    x_mapped = np.unravel_index(seen_mapped, shape)[0]
+    assert not np.any((x_mapped >= 25) & (x_mapped < 30)) and x_mapped.max() >= 36
+    assert set(seen_mapped) <= set(seen_open)
+    occupied[30] = True
+    walled = visible_unexplored(WIDE_CONE, eye, np.array([40, 24, 8]), unexplored, occupied,
+                                VOXEL)
+    assert 0 < len(walled) < len(seen_open)
+    assert np.unravel_index(walled, shape)[0].max() < 30
+
+
+def _pocket_hall(sealed: bool) -> tuple[VoxelMap, np.ndarray]:
+    """The tall hall all mapped but for 16 unexplored voxels in a pocket under the ceiling
+    and one exposed voxel beside it, nearest the partition's barycenter; ``sealed``: the
+    pocket's walls are mapped occupied (as a solid's surface), else free."""
+    vm = VoxelMap(MapParams(voxel_size_m=VOXEL, bounds_min_m=(0, 0, 0), bounds_max_m=(8, 4, 4)))
+    ijk = np.argwhere(np.ones(vm.shape, dtype=bool))
+    vm.set_state(ijk, FREE)
+    trav = np.zeros(vm.shape, dtype=bool)
+    trav[:, :, 2:6] = True
+    lo, hi = np.array([18, 4, 12]), np.array([24, 8, 16])
+    pocket = ijk[((ijk >= lo) & (ijk < hi)).all(axis=1)]
+    inner = ((pocket > lo) & (pocket < hi - 1)).all(axis=1)
+    if sealed:
+        vm.set_state(pocket[~inner], OCCUPIED)
+    vm.set_state(pocket[inner], 0)
+    vm.set_state(np.array([[24, 4, 12]]), 0)
+    return vm, trav
+
+
+@pytest.mark.parametrize("sealed", [False, True])
+def test_a_viewpoint_that_would_show_too_little_is_not_taken(sealed: bool) -> None:
+    """The exposed voxel is the target and is in sight either way; sealed, it is all the
+    camera would see of the partition's 17 unexplored voxels, fewer than (1 - μ1) n."""
+    vm, trav = _pocket_hall(sealed)
+    params = ExplorationParams(coverage_ratio=0.999, min_half_edge_m=2.0)
+    cone = ViewCone(slope=0.5, range_m=6.0, height_slope=1.0)
+    selector = GoalSelector(params, vm.grid, cone)
+    part = selector.partition(vm)
+    box = part.find(np.array([24, 4, 12]))
+    assert part.unexplored[box] == 17 and part.unexplored[box] >= 0.001 * part.total[box]
+    choice = selector.select(vm, np.array([1.0, 2.0, 1.0]), np.zeros(3), trav)
+    if sealed:
+        assert choice is None and selector.views_rejected == 1
+    else:
+        assert choice is not None and choice.viewpoint and selector.views_rejected == 0
+        assert tuple(choice.goal_voxel) == (24, 4, 12)
+        assert 0.001 * part.total[box] <= choice.view_estimate <= 17
