@@ -140,6 +140,9 @@ class GuidanceCounters:
     mpc_kept_last: int = 0
     """MPC ticks that flew on along the last solution after ``MpcInfeasible`` (at most
     two in a row; the third holds and replans)."""
+    mpc_corridor_retries: int = 0
+    """MPC solves retried with the corridors of a slower clock
+    (``trajectory.corridor_lag``)."""
     mpc_ticks_skipped: int = 0
     """MPC ticks not solved because a later one was already due (the caller fell behind)."""
 
@@ -905,6 +908,7 @@ class Guidance:
         try:
             sol = self._follower.plan(t, chi0, self._obstacles, limit)
         except MpcInfeasible:
+            self.counters.mpc_corridor_retries = self.mpc.n_corridor_retries
             self.counters.mpc_infeasible += 1
             self._infeasible_run += 1
             prev = self.solution
@@ -931,6 +935,7 @@ class Guidance:
             return
         self._infeasible_run = 0
         self.counters.mpc_solves += 1
+        self.counters.mpc_corridor_retries = self.mpc.n_corridor_retries
         if self._follower.limited:
             self.counters.unseen_holds += 1
             slow = float(np.linalg.norm(state.vel_enu_m_s)) < 0.2

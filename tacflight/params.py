@@ -582,6 +582,16 @@ class TrajectoryParams:
     0.11-0.14 m for a second on end. Here a plan never goes farther out than the vehicle
     already is. In [0, 0.25] (0: the paper's hard constraint from the first step).
     Default 0.1."""
+    corridor_lag: float = 0.0
+    """Addition, off by default: when the QP has no usable solution, it is solved once more
+    with each step's corridor taken at the arc length a clock slower by 1 + this would have
+    reached (1: half as fast), so a step may stay in an earlier segment's corridor while the
+    vehicle cannot yet reach the next one (from a hover, 0.14 m beside a door's corridor due
+    0.5 s ahead); if that plan is used, the path's clock runs that much slower until the next
+    one. Every corridor is clear of obstacles, so the retry is as safe as the first try.
+    With 1, the office's tactical mission took 316 s against 308 s, and five soak missions in
+    halls of 3.7-3.9 m took 2,920 s against 2,620 s, all covered (seed 0, one run each): it
+    stays off until that cost is understood. >= 0. Default 0 (no retry)."""
     corridor_half_width_m: float = 1.0
     """The corridor of a path segment lies within the segment's axis-aligned bounding box grown
     by this much [m]; obstacle points are gathered in it grown by ``collision_radius_m``
@@ -679,6 +689,7 @@ class TrajectoryParams:
         check_positive(f"{p}.corridor_half_width_m", self.corridor_half_width_m)
         check_range(f"{p}.corridor_start_tolerance_m", self.corridor_start_tolerance_m, 0.0,
                     0.25)
+        check_nonnegative(f"{p}.corridor_lag", self.corridor_lag)
         check_range(f"{p}.tracking_lag_s", self.tracking_lag_s, 0.0, 1.0)
         check_range(f"{p}.tracking_lag_window_s", self.tracking_lag_window_s, self.dt_s,
                     10.0)

@@ -37,7 +37,11 @@ Constraints (rows of A, l <= A z <= u; per step j = 1 … N the rows are grouped
   on r_j (with ``tracking_lag_s`` τ > 0 on r_j + τ (ṙ_{j-k} - ṙ_j), where the autopilot will
   have the vehicle, see that parameter): step j gets
   the corridor of the path segment the vehicle is due on at t + j ΔT (arc length
-  s(τ + j ΔT)). Corridors are built on the planner's segments, which are clear
+  s(τ + j ΔT); with ``corridor_lag`` > 0, off by default, a QP with no usable solution is
+  solved once more with the corridors at s(τ + j ΔT / (1 + ``corridor_lag``)), for a vehicle
+  that cannot keep up with the clock, and a :class:`PathFollower` then runs its clock that
+  much slower until the next plan).
+  Corridors are built on the planner's segments, which are clear
   of obstacles, never on chords between stride ends (those cut corners), and are cached until
   the path or the map changes; since their normals are fixed, a step's corridor lives in the
   bounds only;
@@ -95,6 +99,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 import osqp
@@ -220,6 +225,8 @@ class MpcSolution:
     ``corridors``). ``progress_m``: the arc length s used; ``terminal_point_m`` (3,) r̂_{k+ν_s};
     ``terminal_accel_m_s2`` (3,) the final acceleration (24); ``yaw_target_rad`` ψ_f;
     ``barrier_weights`` (N,) the g⁻¹ used; ``offset`` (14,) the solve's origin.
+    ``corridors_lagged``: whether the steps' corridors are those of a slower clock (the retry
+    of ``TrajectoryParams.corridor_lag``).
     """
 
     t0_s: float
@@ -241,6 +248,7 @@ class MpcSolution:
     info: SolveInfo
     model: LinearModel = field(repr=False)
     vehicle: VehicleParams = field(repr=False)
+    corridors_lagged: bool = False
 
     @property
     def horizon_steps(self) -> int:
@@ -411,6 +419,8 @@ class TacticalMpc:
         self.n_weight_updates = 0
         """Solves that handed new weights to OSQP (and refactored)."""
         self.n_solves = 0
+        self.n_corridor_retries = 0
+        """Solves retried with the corridors of a slower clock (``corridor_lag``)."""
         """Solves attempted."""
         self._build_structure()
 
@@ -745,23 +755,9 @@ class TacticalMpc:
         acc_end = np.zeros(3) if at_end else self._clip_terminal_accel(
             final_acceleration(path.at(s_way[-3]), terminal, following, dist_end, p))
 
-        s_steps = np.minimum(clock.s_at(tau0 + p.dt_s * np.arange(1, n_steps + 1)), end_m)
-        seg_of_step = path.segment_index(s_steps)
-        corridors: list[Corridor] = []
-        step_corridor = np.empty(n_steps, dtype=int)
-        try:
-            for i in np.unique(seg_of_step):
-                pieces = self.corridor_for_segment(path, int(i), obstacles)
-                starts = np.array([start for start, _ in pieces])
-                mine = seg_of_step == i
-                piece = np.clip(np.searchsorted(starts, s_steps[mine], side="right") - 1, 0,
-                                len(pieces) - 1)
-                used = np.unique(piece)
-                step_corridor[mine] = len(corridors) + np.searchsorted(used, piece)
-                corridors.extend(pieces[k][1] for k in used)
-        except CorridorError as exc:
-            self.reset()
-            raise MpcInfeasible(f"no collision corridor: {exc}") from None
+        step_times = p.dt_s * np.arange(1, n_steps + 1)
+        s_steps = np.minimum(clock.s_at(tau0 + step_times), end_m)
+        corridors, step_corridor = self._step_corridors(path, s_steps, obstacles)
 
         # --- barrier weights along the previous solution -----------------------------------
         shift = self._shift_steps(t_s)
@@ -793,62 +789,37 @@ class TacticalMpc:
             x_ws, y_ws = self._warm_start(x0, float(t_s))
             warm = True
 
-        if self._solver is None:
-            self._solver = osqp.OSQP()
-            self._solver.setup(self._p_csc(), q, self._a_matrix, lo_b, hi_b,
-                               **self.osqp_settings())
-            self._rho = float(self._solver.settings.rho)
-            push = True
-        else:
-            self._carry_rho()
-            if push:
-                self._solver.update(q=q, l=lo_b, u=hi_b, Px=self._p_data)
-            else:
-                self._solver.update(q=q, l=lo_b, u=hi_b)
-        rho_used = math.nan if self._rho is None else self._rho
+        push = push or self._solver is None
         if push:
             self.n_weight_updates += 1
-        if warm:
-            self._solver.warm_start(x=x_ws, y=y_ws)
-        else:
-            self._solver.warm_start(x=np.zeros(self.n_vars), y=np.zeros(self.n_rows))
-        res = self._solver.solve(raise_error=False)
+        res, rho_used = self._solve_qp(q, lo_b, hi_b, push, x_ws, y_ws)
+        checked = self._check(res, x0, lo_b, hi_b)
+        corridors_lagged = False
+        if isinstance(checked, MpcInfeasible) and p.corridor_lag > 0.0:
+            # The steps' corridors follow the path's clock; a vehicle that cannot keep up
+            # with it (from a hover, 0.14 m beside a door's corridor due 0.5 s ahead) finds
+            # the next corridor out of its reach. Retry with the corridors of a slower clock:
+            # every one of them is clear of obstacles, so any assignment is as safe.
+            s_lag = np.minimum(clock.s_at(tau0 + step_times / (1.0 + p.corridor_lag)), end_m)
+            lagged, lag_step = self._step_corridors(path, s_lag, obstacles)
+            lo_l, hi_l = self._bounds(x0, lagged, lag_step, terminal, acc_end, at_end)
+            if not (np.array_equal(lo_l, lo_b) and np.array_equal(hi_l, hi_b)):
+                self.n_corridor_retries += 1
+                retry, rho_retry = self._solve_qp(q, lo_l, hi_l, False, x_ws, y_ws)
+                checked_retry = self._check(retry, x0, lo_l, hi_l)
+                if not isinstance(checked_retry, MpcInfeasible):
+                    res, rho_used, checked = retry, rho_retry, checked_retry
+                    corridors, step_corridor, lo_b, hi_b = lagged, lag_step, lo_l, hi_l
+                    corridors_lagged = True
+        self._last_qp = (q, lo_b, hi_b)
+        if isinstance(checked, MpcInfeasible):
+            self.reset()
+            raise checked
+        lam, local, worst = checked
         info = res.info
         setup_time = float(getattr(info, "setup_time", 0.0))
         update_time = float(getattr(info, "update_time", 0.0))
-        self._last_qp = (q, lo_b, hi_b)
-        if int(getattr(info, "rho_updates", 0)) > 0:
-            self._rho = None  # OSQP moved ρ itself, to a value it does not report
-        status_val = int(info.status_val)
-        status_name = osqp.SolverStatus(status_val).name
-        z = np.asarray(res.x, dtype=float)
-        # At the iteration limit the last iterate is often a good trajectory that OSQP's own
-        # (tight) tolerances did not certify yet: it goes through the same check below, which
-        # re-simulates it exactly, and is used only if every constraint holds.
-        last_iterate = (status_val == int(osqp.SolverStatus.OSQP_MAX_ITER_REACHED)
-                        and z.shape == (self.n_vars,) and bool(np.all(np.isfinite(z))))
-        if status_val not in (int(osqp.SolverStatus.OSQP_SOLVED),
-                              int(osqp.SolverStatus.OSQP_SOLVED_INACCURATE)) and \
-                not last_iterate:
-            self.reset()
-            reason = _STATUS_REASONS.get(status_name, f"OSQP failed ({status_name})")
-            raise MpcInfeasible(reason, status_name)
-
-        # --- re-simulate, check, recover ----------------------------------------------------
-        lam = z[: _NZ * n_steps].reshape(n_steps, _NZ)[:, N_STATES:]
-        local = self._simulate(x0, lam)
-        z_sim = np.concatenate([np.hstack([local[:-1], lam]).ravel(), local[-1]])
-        az = self._a_matrix @ z_sim
-        viol = np.maximum(np.maximum(lo_b - az, az - hi_b), 0.0)
-        worst_row = int(np.argmax(viol / self._row_tol))
-        worst = float(viol[worst_row])
-        if not math.isfinite(worst) or worst > self._row_tol[worst_row]:
-            self.reset()
-            prefix = (_STATUS_REASONS[status_name] + ", and its last iterate"
-                      if last_iterate else "the solution")
-            raise MpcInfeasible(
-                f"{prefix} breaks the constraint {self.describe_row(worst_row)} by "
-                f"{worst:.3g} (OSQP status {status_name})", status_name)
+        status_name = osqp.SolverStatus(int(info.status_val)).name
 
         lam_ext = np.vstack([lam, lam[-1:]])
         snap, yaw_acc = self.model.highest_derivatives(local, lam_ext)
@@ -868,7 +839,7 @@ class TacticalMpc:
             offset=offset,
             info=SolveInfo(status_name, int(info.iter), setup_time, update_time,
                            float(info.solve_time), warm, worst, bool(push), rho_used),
-            model=self.model, vehicle=self.vehicle,
+            model=self.model, vehicle=self.vehicle, corridors_lagged=corridors_lagged,
         )
         if self._prev is not None and self._prev_y is not None:
             self._older = (self._prev.t0_s, self._prev.inputs, self._prev_y)
@@ -961,6 +932,88 @@ class TacticalMpc:
         qz[:, N_STATES:] = (-2.0 * w_rl[:, None] * (tgt @ self._r_rl)
                             + self._disc[:, None] * self._q_l[None, :])
         return q
+
+    def _step_corridors(self, path: WaypointPath, s_steps: np.ndarray,
+                        obstacles: ObstacleQuery) -> tuple[list[Corridor], np.ndarray]:
+        """The corridors in use and the one of each step (N,), for steps due at arc lengths
+        ``s_steps`` (N,) [m]: each gets its segment's corridor piece holding that arc length."""
+        seg_of_step = path.segment_index(s_steps)
+        corridors: list[Corridor] = []
+        step_corridor = np.empty(len(s_steps), dtype=int)
+        try:
+            for i in np.unique(seg_of_step):
+                pieces = self.corridor_for_segment(path, int(i), obstacles)
+                starts = np.array([start for start, _ in pieces])
+                mine = seg_of_step == i
+                piece = np.clip(np.searchsorted(starts, s_steps[mine], side="right") - 1, 0,
+                                len(pieces) - 1)
+                used = np.unique(piece)
+                step_corridor[mine] = len(corridors) + np.searchsorted(used, piece)
+                corridors.extend(pieces[k][1] for k in used)
+        except CorridorError as exc:
+            self.reset()
+            raise MpcInfeasible(f"no collision corridor: {exc}") from None
+        return corridors, step_corridor
+
+    def _solve_qp(self, q: np.ndarray, lo_b: np.ndarray, hi_b: np.ndarray, push: bool,
+                  x_ws: np.ndarray | None, y_ws: np.ndarray | None) -> tuple[Any, float]:
+        """One OSQP solve with this q, l, u (and the held weights if ``push``), warm-started
+        from (``x_ws``, ``y_ws``) or from zeros: OSQP's result and the ρ it started with (NaN
+        if unknown)."""
+        if self._solver is None:
+            self._solver = osqp.OSQP()
+            self._solver.setup(self._p_csc(), q, self._a_matrix, lo_b, hi_b,
+                               **self.osqp_settings())
+            self._rho = float(self._solver.settings.rho)
+        else:
+            self._carry_rho()
+            if push:
+                self._solver.update(q=q, l=lo_b, u=hi_b, Px=self._p_data)
+            else:
+                self._solver.update(q=q, l=lo_b, u=hi_b)
+        if x_ws is not None and y_ws is not None:
+            self._solver.warm_start(x=x_ws, y=y_ws)
+        else:
+            self._solver.warm_start(x=np.zeros(self.n_vars), y=np.zeros(self.n_rows))
+        rho_used = math.nan if self._rho is None else self._rho
+        res = self._solver.solve(raise_error=False)
+        if int(getattr(res.info, "rho_updates", 0)) > 0:
+            self._rho = None  # OSQP moved ρ itself, to a value it does not report
+        return res, rho_used
+
+    def _check(self, res: Any, x0: np.ndarray, lo_b: np.ndarray, hi_b: np.ndarray
+               ) -> tuple[np.ndarray, np.ndarray, float] | MpcInfeasible:
+        """OSQP's result re-simulated through (13) and checked against every row: (λ (N, 4),
+        the states (N + 1, 14) relative to the offset, the largest row violation), or the
+        :class:`MpcInfeasible` saying why it cannot be used."""
+        n_steps = self.n_steps
+        status_val = int(res.info.status_val)
+        status_name = osqp.SolverStatus(status_val).name
+        z = np.asarray(res.x, dtype=float)
+        # At the iteration limit the last iterate is often a good trajectory that OSQP's own
+        # (tight) tolerances did not certify yet: it goes through the same check below, which
+        # re-simulates it exactly, and is used only if every constraint holds.
+        last_iterate = (status_val == int(osqp.SolverStatus.OSQP_MAX_ITER_REACHED)
+                        and z.shape == (self.n_vars,) and bool(np.all(np.isfinite(z))))
+        if status_val not in (int(osqp.SolverStatus.OSQP_SOLVED),
+                              int(osqp.SolverStatus.OSQP_SOLVED_INACCURATE)) and \
+                not last_iterate:
+            reason = _STATUS_REASONS.get(status_name, f"OSQP failed ({status_name})")
+            return MpcInfeasible(reason, status_name)
+        lam = z[: _NZ * n_steps].reshape(n_steps, _NZ)[:, N_STATES:]
+        local = self._simulate(x0, lam)
+        z_sim = np.concatenate([np.hstack([local[:-1], lam]).ravel(), local[-1]])
+        az = self._a_matrix @ z_sim
+        viol = np.maximum(np.maximum(lo_b - az, az - hi_b), 0.0)
+        worst_row = int(np.argmax(viol / self._row_tol))
+        worst = float(viol[worst_row])
+        if not math.isfinite(worst) or worst > self._row_tol[worst_row]:
+            prefix = (_STATUS_REASONS[status_name] + ", and its last iterate"
+                      if last_iterate else "the solution")
+            return MpcInfeasible(
+                f"{prefix} breaks the constraint {self.describe_row(worst_row)} by "
+                f"{worst:.3g} (OSQP status {status_name})", status_name)
+        return lam, local, worst
 
     def _bounds(self, x0: np.ndarray, corridors: list[Corridor], step_corridor: np.ndarray,
                 terminal: np.ndarray, acc_end: np.ndarray, at_end: bool
@@ -1132,7 +1185,14 @@ class PathFollower:
             limit_m = max(float(limit_m), s)
             self.limited = True
         self._last_s = s
-        return self.mpc.plan(t_s, chi0, self.path, s, obstacles, limit_m=limit_m)
+        sol = self.mpc.plan(t_s, chi0, self.path, s, obstacles, limit_m=limit_m)
+        if sol.corridors_lagged:
+            # The plan keeps to the corridors of a clock slower by 1 + corridor_lag: until
+            # the next plan, the clock runs that much slower too, so the next one starts
+            # where this one is due, not where the vehicle cannot yet be.
+            lag = self.mpc.params.corridor_lag
+            self.held_s += self.mpc.params.replan_period_s * lag / (1.0 + lag)
+        return sol
 
     @property
     def last_progress_m(self) -> float:

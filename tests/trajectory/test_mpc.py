@@ -587,3 +587,59 @@ def test_a_turn_away_from_the_yaw_target_runs_on_feasibly_and_comes_back() -> No
     stop = 1.4 + TACTICAL.max_yaw_rate_rad_s ** 2 / (2 * TACTICAL.max_yaw_accel_rad_s2)
     assert yaw.max() >= stop - 0.1  # it could not stop sooner
     assert abs(yaw[-1]) < 1.0  # and turns back toward the target
+
+
+def door_wall() -> PointObstacles:
+    """A wall of 0.2 m voxel centres at y = 11.5 and 11.7 with a door between the jambs'
+    centres at x = 24.3 and 25.7: the door's corridor lets x from 24.8 to 25.2 (the collision
+    radius 0.5 m), as in the bundled office where the MPC stalled (tactical, 191-198 s)."""
+    xs = np.round(np.arange(20.1, 30.0, 0.2), 3)
+    xs = xs[(xs <= 24.31) | (xs >= 25.69)]
+    return PointObstacles(np.array([[x, y, z] for x in xs for y in (11.5, 11.7)
+                                    for z in np.arange(0.1, 3.0, 0.2)]))
+
+
+def test_a_hover_beside_the_next_corridor_retries_with_a_slower_clock_and_keeps_clear(
+        ) -> None:
+    # Hovering 0.14 m beside the door's corridor, which the path's clock is due on 0.5 s on:
+    # from rest it cannot be inside by then.
+    start = [24.66, 12.04, 0.9]
+    path = WaypointPath(np.array([start, [24.9, 11.9, 0.9], [24.9, 10.3, 0.9],
+                                  [24.9, 8.0, 0.9]]))
+    chi0 = chi_from_kinematics(start, yaw_rad=-math.pi / 2)
+    walls = door_wall()
+    assert TACTICAL.corridor_lag == 0.0  # off by default
+    no_retry = TacticalMpc(TACTICAL, VEHICLE)
+    with pytest.raises(MpcInfeasible):
+        no_retry.plan(0.0, chi0, path, 0.0, walls)
+    assert no_retry.n_corridor_retries == 0
+    lagged = dataclasses.replace(TACTICAL, corridor_lag=1.0)
+    mpc = TacticalMpc(lagged, VEHICLE)
+    sol = mpc.plan(0.0, chi0, path, 0.0, walls)
+    assert mpc.n_corridor_retries == 1
+    # The retry kept the first segment's corridor longer than the clock would have...
+    first_door_step = int(np.argmax(sol.step_corridor > 0))
+    assert first_door_step * TACTICAL.dt_s > 0.5 + 1e-9
+    # ...and the trajectory is clear of the wall: where the autopilot will have the vehicle
+    # (tracking_lag_s) inside each step's own corridor, and the planned positions about the
+    # collision radius from every obstacle point (the lag term lets r itself lie a few
+    # centimetres past a face while the vehicle speeds up away from it).
+    assert lag_excess(sol, lagged.tracking_lag_s, mpc.lag_window_steps) <= 0.011
+    d = np.linalg.norm(sol.states[:, None, POS] - walls.points_m[None, :, :], axis=2)
+    assert d.min() >= TACTICAL.collision_radius_m - 0.05
+    # A second solve along the same path goes on from it, through the door.
+    follower = PathFollower(mpc, path, 0.0)
+    chi, t = chi0, 0.0
+    for _ in range(40):
+        sol = follower.plan(t, chi, walls)
+        t = round(t + TACTICAL.replan_period_s, 9)
+        chi = sol.state_at(t)
+        d = np.linalg.norm(chi[None, POS] - walls.points_m, axis=1)
+        assert d.min() >= TACTICAL.collision_radius_m - 0.05
+    assert chi[1] < 11.0  # through the door
+
+
+def test_the_corridor_lag_is_a_nonnegative_number() -> None:
+    for bad in (-0.5, float("nan")):
+        with pytest.raises(ValueError, match="trajectory.corridor_lag"):
+            dataclasses.replace(TACTICAL, corridor_lag=bad)
