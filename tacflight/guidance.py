@@ -69,6 +69,12 @@ MAP_FORMAT_VERSION = 1
 """Version of the ``.npz`` map format written by :func:`save_map`."""
 
 _MAX_INFEASIBLE_IN_A_ROW = 3
+
+LOOK_START_SPEED_M_S = 0.2
+"""A turn on the spot to face a viewpoint's target starts only below this speed [m/s]: the
+turn holds the position where it starts, and a position step under a vehicle still at speed
+overshoots (soak world 7, reckless: the turn began 0.11 m before the viewpoint at 0.82 m/s,
+0.42 m from a wall; the tracker ran 0.28 m past the hold, into the wall)."""
 """MPC failures in a row after which the path is replanned from where the vehicle is."""
 
 
@@ -542,8 +548,11 @@ class Guidance:
             need_goal = True
         if not need_goal and self._path_done(t, pos):
             if self._goal_view and not self._faced and self._follower is not None:
-                # Arrived (not a path dropped on the way, at speed: that is a new goal).
-                self._face_target(t, pos)
+                # Arrived (not a path dropped on the way, at speed: that is a new goal). The
+                # turn holds the vehicle where it starts, so it starts once the MPC has
+                # brought the vehicle to rest at the path's end.
+                if float(np.linalg.norm(state.vel_enu_m_s)) < LOOK_START_SPEED_M_S:
+                    self._face_target(t, pos)
                 return
             need_goal = True
         for _ in range(gp.max_goal_retries):

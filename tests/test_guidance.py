@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from tacflight.guidance import Braking, Guidance, Phase, load_map, save_map
+from tacflight.guidance import LOOK_START_SPEED_M_S, Braking, Guidance, Phase, load_map, save_map
 from tacflight.mapping import OCCUPIED
 from tacflight.messages import VehicleState, quat_from_euler
 from tacflight.params import load_config
@@ -541,3 +541,27 @@ def test_the_floor_is_no_cover_for_the_shelter_cost(in_band: bool) -> None:
             np.array([floor_d - g.params.planning_margin_m]), cfg.planning)[0]))
         assert w_mid < 0.7
         assert r_o[2] < 0.0  # on the floor
+
+
+def test_the_turn_at_a_viewpoint_starts_only_once_the_vehicle_is_at_rest() -> None:
+    # The path's end counts as reached within 0.5 m of it, where the MPC is still braking;
+    # the turn holds the position where it starts, so it waits until the vehicle is slow.
+    goal, target = np.array([3.5, 1.5, 1.2]), np.array([3.5, 3.9, 1.2])
+    g = _guidance(goal_source=_ViewpointGoal(goal, target, True))
+    _see_free(g, x_max=6.0)
+    t = _fly_to_explore(g)
+    pos, vel = HOME.copy(), np.zeros(3)
+    speed_at_turn = None
+    while g.goals.calls < 2 and t < 60.0:
+        state = _state(t, pos, vel)
+        before = g.counters.view_turns
+        sp = g.step(t, state)
+        if g.counters.view_turns > before:
+            speed_at_turn = float(np.linalg.norm(vel))
+            gap = float(np.linalg.norm(pos - goal))
+        pos = np.asarray(sp.position_enu_m, dtype=float).copy()
+        vel = np.asarray(sp.vel_enu_m_s, dtype=float).copy()
+        t += 0.02
+    assert speed_at_turn is not None and g.counters.view_turns == 1
+    assert speed_at_turn < LOOK_START_SPEED_M_S
+    assert gap < 0.5
