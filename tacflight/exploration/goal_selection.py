@@ -67,9 +67,10 @@ ends at the first occupied one; :func:`visible_unexplored`), and they must reach
 sufficiently unexplored; otherwise the partition stays inaccessible. A line of sight to the
 target alone is no test of that: a partition that a solid cuts through keeps its unmapped
 interior for ever, and a target on an unmapped patch of its surface, or beside it, is in
-sight. Measured on the bundled hall (seed 0), before → after: tactical 476 → 347 s, reckless
-559 → 426 s to coverage (0.9985 and 0.9997 of the observable voxels); before, the last 220 s
-of the reckless mission went on 18 viewpoint goals for 0.0007 of coverage.
+sight. Measured against the code before, side by side in one install (seed 0; mission time
+to coverage): hall tactical 460 → 342 s, reckless 520 → 405 s; warehouse 558 → 471 s and
+667 → 578 s; coverage 0.999-1.000. Before, the last 220 s of the hall's reckless mission went
+on 18 viewpoint goals for 0.0007 of coverage.
 
 Termination with unobservable volumes (:class:`GoalSelector`): a reachable voxel may never be
 mapped (seen only at grazing angles, or behind what the camera cannot resolve), so a
