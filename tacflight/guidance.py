@@ -69,13 +69,13 @@ MAP_FORMAT_VERSION = 1
 """Version of the ``.npz`` map format written by :func:`save_map`."""
 
 _MAX_INFEASIBLE_IN_A_ROW = 3
+"""MPC failures in a row after which the path is replanned from where the vehicle is."""
 
 LOOK_START_SPEED_M_S = 0.2
 """A turn on the spot to face a viewpoint's target starts only below this speed [m/s]: the
 turn holds the position where it starts, and a position step under a vehicle still at speed
 overshoots (soak world 7, reckless: the turn began 0.11 m before the viewpoint at 0.82 m/s,
 0.42 m from a wall; the tracker ran 0.28 m past the hold, into the wall)."""
-"""MPC failures in a row after which the path is replanned from where the vehicle is."""
 
 
 class Phase(enum.Enum):
@@ -917,7 +917,9 @@ class Guidance:
         try:
             sol = self._follower.plan(t, chi0, self._obstacles, limit)
         except MpcInfeasible:
-            self.counters.mpc_corridor_retries = self.mpc.n_corridor_retries
+            sol = None
+        self.counters.mpc_corridor_retries = self.mpc.n_corridor_retries
+        if sol is None:
             self.counters.mpc_infeasible += 1
             self._infeasible_run += 1
             prev = self.solution
@@ -944,7 +946,6 @@ class Guidance:
             return
         self._infeasible_run = 0
         self.counters.mpc_solves += 1
-        self.counters.mpc_corridor_retries = self.mpc.n_corridor_retries
         if self._follower.limited:
             self.counters.unseen_holds += 1
             slow = float(np.linalg.norm(state.vel_enu_m_s)) < 0.2

@@ -446,6 +446,15 @@ class _ViewpointGoal:
         return False
 
 
+def _exploring_toward(goal: np.ndarray, target: np.ndarray,
+                      viewpoint: bool) -> tuple[Guidance, float]:
+    """A guidance with one (viewpoint) goal, the room seen free, taken off and exploring:
+    (the guidance, the time [s])."""
+    g = _guidance(goal_source=_ViewpointGoal(goal, target, viewpoint))
+    _see_free(g, x_max=6.0)
+    return g, _fly_to_explore(g)
+
+
 @pytest.mark.parametrize("viewpoint", [True, False])
 def test_at_a_viewpoint_the_vehicle_turns_to_face_the_target(viewpoint: bool) -> None:
     # Flying east to a viewpoint whose target lies due north (90 deg left of the arrival
@@ -453,9 +462,7 @@ def test_at_a_viewpoint_the_vehicle_turns_to_face_the_target(viewpoint: bool) ->
     # field of view has swept across the target (90 deg + half the hfov), once, and then
     # asks for the next goal. A goal that is not a viewpoint gets no such turn.
     goal, target = np.array([3.5, 1.5, 1.2]), np.array([3.5, 3.9, 1.2])
-    g = _guidance(goal_source=_ViewpointGoal(goal, target, viewpoint))
-    _see_free(g, x_max=6.0)
-    t = _fly_to_explore(g)
+    g, t = _exploring_toward(goal, target, viewpoint)
     pos, vel, yaw = HOME.copy(), np.zeros(3), 0.0
     yaws, near = [], []
     while g.goals.calls < 2 and t < 60.0:
@@ -486,9 +493,7 @@ def test_a_viewpoint_path_dropped_on_the_way_gets_no_turn_at_speed() -> None:
     # it): that is no arrival. A turn on the spot there would hold the vehicle where it is,
     # at speed (it overshot into a wall so on a generated world); it asks for a new goal.
     goal, target = np.array([5.5, 1.5, 1.2]), np.array([5.5, 3.9, 1.2])
-    g = _guidance(goal_source=_ViewpointGoal(goal, target, True))
-    _see_free(g, x_max=6.0)
-    t = _fly_to_explore(g)
+    g, t = _exploring_toward(goal, target, True)
     pos, vel = HOME.copy(), np.zeros(3)
     while float(np.linalg.norm(vel)) < 0.8 and t < 30.0:
         sp = g.step(t, _state(t, pos, vel))
@@ -547,9 +552,7 @@ def test_the_turn_at_a_viewpoint_starts_only_once_the_vehicle_is_at_rest() -> No
     # The path's end counts as reached within 0.5 m of it, where the MPC is still braking;
     # the turn holds the position where it starts, so it waits until the vehicle is slow.
     goal, target = np.array([3.5, 1.5, 1.2]), np.array([3.5, 3.9, 1.2])
-    g = _guidance(goal_source=_ViewpointGoal(goal, target, True))
-    _see_free(g, x_max=6.0)
-    t = _fly_to_explore(g)
+    g, t = _exploring_toward(goal, target, True)
     pos, vel = HOME.copy(), np.zeros(3)
     speed_at_turn = None
     while g.goals.calls < 2 and t < 60.0:

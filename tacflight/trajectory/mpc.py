@@ -419,9 +419,9 @@ class TacticalMpc:
         self.n_weight_updates = 0
         """Solves that handed new weights to OSQP (and refactored)."""
         self.n_solves = 0
+        """Solves attempted."""
         self.n_corridor_retries = 0
         """Solves retried with the corridors of a slower clock (``corridor_lag``)."""
-        """Solves attempted."""
         self._build_structure()
 
     # ----------------------------------------------------------------------------------------
