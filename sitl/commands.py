@@ -64,7 +64,12 @@ def _fly(args: argparse.Namespace, preset: str, planner: str, show: bool = True)
 
 def _print_figures(figures: dict[str, Any]) -> None:
     for key, value in figures.items():
-        if isinstance(value, float):
+        if key == "timing":
+            from tacflight.timing import format_summary
+
+            print("timing (wall time per stage; share of wall_s):")
+            print(format_summary(value, figures.get("wall_s")))
+        elif isinstance(value, float):
             print(f"{key}: {value:.6g}")
         else:
             print(f"{key}: {value}")

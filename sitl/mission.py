@@ -35,6 +35,7 @@ from sitl.tracker import SetpointTracker, TrajectorySetpoint
 from sitl.world import World
 from tacflight.guidance import Guidance, Phase
 from tacflight.params import Config
+from tacflight.timing import StageTimes
 
 PLANNERS = ("tactical", "frontier")
 """Goal sources: ``tactical`` (Algorithm 1 of the preset) and ``frontier`` (the
@@ -105,15 +106,22 @@ def run_mission(
     last_progress_t = 0.0
     explored_at_cov: int | None = None
     setpoint = None
+    sim_times = StageTimes()
+    clock = time.perf_counter
     k = 0
     for k in range(n_max + 1):
         t = k * dt
         state = quad.state
         if k % cam_every == 0:
             pose = state.pose()
-            guidance.on_depth(camera.frame(pose, t), pose)
+            t0 = clock()
+            frame = camera.frame(pose, t)
+            sim_times.add("sim_camera", clock() - t0)
+            guidance.on_depth(frame, pose)
         if k % sp_every == 0 or setpoint is None:
+            t0 = clock()
             new_setpoint = guidance.step(t, state)
+            sim_times.add("guidance_step", clock() - t0)
             if new_setpoint is not setpoint:
                 setpoint = new_setpoint
                 command = TrajectorySetpoint.from_setpoint(setpoint)
@@ -142,8 +150,10 @@ def run_mission(
             quad.disarm()
             terminated = "covered"
             break
+        t0 = clock()
         rotors = tracker.update(t, state, command, landed=quad.landed)
         quad.advance_to(t + dt, rotors)
+        sim_times.add("sim_physics", clock() - t0)
     t_end = k * dt
     if not times or times[-1] < t_end:
         times.append(t_end)
@@ -184,6 +194,7 @@ def run_mission(
         "wall_s": wall,
         "realtime_factor": t_end / wall if wall > 0 else math.inf,
         "terminated": terminated,
+        "timing": {**guidance.times.summary(), **sim_times.summary()},
         "counters": guidance.counters.as_dict(),
         "goal_selection": _goal_figures(guidance.goals),
     })
@@ -201,8 +212,13 @@ def _goal_figures(goals: Any) -> dict[str, int]:
     return out
 
 
-WALL_KEYS = ("wall_s", "realtime_factor")
-"""Figures that depend on the wall clock (left out when comparing runs for determinism)."""
+WALL_KEYS = ("wall_s", "realtime_factor", "timing")
+"""Figures that depend on the wall clock (left out when comparing runs for determinism).
+``timing``: per stage (:mod:`tacflight.timing`), the guidance's (``map``, ``replan``,
+``map_to_planner``, ``goal_selection``, ``path``, ``mpc``, ``mpc_infeasible``, ``osqp``) and
+the loop's (``guidance_step``, a whole :meth:`~tacflight.guidance.Guidance.step`;
+``sim_camera``, a rendered frame; ``sim_physics``, a tick of the tracker and the quadrotor):
+calls, total [s], mean, median, 99th percentile and worst [ms]."""
 
 
 def progress_bar(stream: Any = None) -> Callable[[float, float, str], None] | None:

@@ -42,6 +42,7 @@ from __future__ import annotations
 import copy
 import enum
 import math
+import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any, Protocol
@@ -55,6 +56,7 @@ from tacflight.mapping.cover import CoverField, CoverView
 from tacflight.messages import DepthFrame, Pose, Setpoint, VehicleState, quat_from_euler
 from tacflight.params import Config, MapParams
 from tacflight.planning import GoalUnreachable, LpaStarPlanner, PlanTimeout, StartOccupied
+from tacflight.timing import StageTimes
 from tacflight.trajectory import (
     MpcInfeasible,
     MpcSolution,
@@ -178,6 +180,12 @@ class Guidance:
                                   else GoalSelector(config.exploration, self.map.grid,
                                                     _view_cone(config)))
         self.mpc = TacticalMpc(config.trajectory, config.vehicle)
+        self.times = StageTimes()
+        """Wall time of each stage's calls (:mod:`tacflight.timing`): ``map`` (a frame's
+        integration), ``replan`` (a replanning tick, of which ``map_to_planner``,
+        ``goal_selection`` and ``path``), ``mpc`` (a solve; ``mpc_infeasible`` again for those
+        that found nothing) and ``osqp`` (OSQP's update and solve calls in it)."""
+        self.mpc.times = self.times
         self.home_enu_m = np.asarray(home_enu_m, dtype=float).copy()
         if self.home_enu_m.shape != (3,) or not np.all(np.isfinite(self.home_enu_m)):
             raise ValueError(f"home_enu_m must be 3 finite numbers, got {home_enu_m!r}")
@@ -250,11 +258,14 @@ class Guidance:
         obstacle near the current path brings the next replanning tick forward to the next
         :meth:`step`.
         """
+        t0 = time.perf_counter()
         try:
             update = self.map.integrate(frame, pose)
         except ValueError:
             self.counters.bad_frames += 1
             return
+        finally:
+            self.times.add("map", time.perf_counter() - t0)
         self.counters.frames += 1
         added, removed = update.occupied_added, update.occupied_removed
         if added.size or removed.size:
@@ -520,6 +531,10 @@ class Guidance:
         return changed
 
     def _replan(self, t: float, state: VehicleState) -> None:
+        with self.times.stage("replan"):
+            self._replan_timed(t, state)
+
+    def _replan_timed(self, t: float, state: VehicleState) -> None:
         gp = self.params
         self._next_replan_t = t + 1.0 / gp.replan_rate_hz
         self._replan_now = False
@@ -531,8 +546,9 @@ class Guidance:
         if self._pending_o:
             changed = np.unique(np.concatenate(self._pending_o))
             self._pending_o.clear()
-            self.planner.update_map(self._banded(self.map.distance_grid()), changed,
-                                    self._shelter())
+            with self.times.stage("map_to_planner"):
+                self.planner.update_map(self._banded(self.map.distance_grid()), changed,
+                                        self._shelter())
         self._refresh_snapshot()
         pos = np.asarray(state.position_enu_m, dtype=float)
         mission = self._resume
@@ -558,8 +574,9 @@ class Guidance:
         for _ in range(gp.max_goal_retries):
             if need_goal:
                 direction = _direction_of(state)
-                choice = self.goals.select(self.map, pos, direction,
-                                           self.planner.graph.traversable_grid())
+                with self.times.stage("goal_selection"):
+                    choice = self.goals.select(self.map, pos, direction,
+                                               self.planner.graph.traversable_grid())
                 if choice is None:
                     self.events["covered"] = t
                     self._start_phase(Phase.RETURN, t, state)
@@ -628,7 +645,8 @@ class Guidance:
         if goal is None:
             return "unreachable"
         try:
-            plan = self.planner.plan(pos, goal)
+            with self.times.stage("path"):
+                plan = self.planner.plan(pos, goal)
         except GoalUnreachable:
             self.counters.goal_unreachable += 1
             return "unreachable"
@@ -914,10 +932,15 @@ class Guidance:
             if blind is not None:
                 self.counters.blind_holds += 1
                 limit = blind if limit is None else min(limit, blind)
+        t0 = time.perf_counter()
         try:
             sol = self._follower.plan(t, chi0, self._obstacles, limit)
         except MpcInfeasible:
             sol = None
+        spent = time.perf_counter() - t0
+        self.times.add("mpc", spent)
+        if sol is None:
+            self.times.add("mpc_infeasible", spent)
         self.counters.mpc_corridor_retries = self.mpc.n_corridor_retries
         if sol is None:
             self.counters.mpc_infeasible += 1

@@ -98,6 +98,7 @@ for the boundary conditions at step N) raise :class:`MpcInfeasible`.
 from __future__ import annotations
 
 import math
+import time
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -107,6 +108,7 @@ import scipy.sparse as sp
 
 from tacflight.messages import Setpoint, quat_from_euler
 from tacflight.params import TrajectoryParams, VehicleParams
+from tacflight.timing import StageTimes
 from tacflight.trajectory.corridor import (
     Corridor,
     CorridorError,
@@ -422,6 +424,9 @@ class TacticalMpc:
         """Solves attempted."""
         self.n_corridor_retries = 0
         """Solves retried with the corridors of a slower clock (``corridor_lag``)."""
+        self.times: StageTimes | None = None
+        """If set, each solve's OSQP calls (setup or update, warm start, solve) are timed in
+        it as stage ``osqp``."""
         self._build_structure()
 
     # ----------------------------------------------------------------------------------------
@@ -960,6 +965,7 @@ class TacticalMpc:
         """One OSQP solve with this q, l, u (and the held weights if ``push``), warm-started
         from (``x_ws``, ``y_ws``) or from zeros: OSQP's result and the ρ it started with (NaN
         if unknown)."""
+        t0 = time.perf_counter()
         if self._solver is None:
             self._solver = osqp.OSQP()
             self._solver.setup(self._p_csc(), q, self._a_matrix, lo_b, hi_b,
@@ -977,6 +983,8 @@ class TacticalMpc:
             self._solver.warm_start(x=np.zeros(self.n_vars), y=np.zeros(self.n_rows))
         rho_used = math.nan if self._rho is None else self._rho
         res = self._solver.solve(raise_error=False)
+        if self.times is not None:
+            self.times.add("osqp", time.perf_counter() - t0)
         if int(getattr(res.info, "rho_updates", 0)) > 0:
             self._rho = None  # OSQP moved ρ itself, to a value it does not report
         return res, rho_used

@@ -23,6 +23,22 @@ def test_test_room_mission_covers_without_collision_and_lands() -> None:
     assert f["coverage"] >= 0.97
     assert 0 < f["mission_time_s"] < f["total_time_s"]
     assert f["min_clearance_m"] > 0.25
+    # Every stage is timed once a call: the counts agree with the counters, and the stages
+    # of the loop fit in the mission's wall time.
+    timing, counters = f["timing"], f["counters"]
+    assert timing["map"]["calls"] == counters["frames"] + counters["bad_frames"]
+    assert timing["replan"]["calls"] == counters["replans"]
+    assert timing["mpc"]["calls"] == counters["mpc_solves"] + counters["mpc_infeasible"]
+    infeasible = timing.get("mpc_infeasible", {"calls": 0})
+    assert infeasible["calls"] == counters["mpc_infeasible"]
+    assert timing["goal_selection"]["calls"] >= counters["goals"]
+    assert timing["osqp"]["calls"] >= timing["mpc"]["calls"] - counters["mpc_infeasible"]
+    assert timing["osqp"]["total_s"] <= timing["mpc"]["total_s"]
+    loop = sum(timing[k]["total_s"] for k in ("map", "guidance_step", "sim_camera",
+                                               "sim_physics"))
+    assert loop <= f["wall_s"]
+    for stage in timing.values():
+        assert 0 <= stage["p50_ms"] <= stage["p99_ms"] <= stage["max_ms"]
     json.dumps(f)  # the figures are JSON
 
 

@@ -1,0 +1,76 @@
+"""Wall time spent in each stage of the guidance loop, for the real-time budget.
+
+The guidance runs its stages at their own rates (map integration at the camera rate, the MPC
+every period, replanning on map change); a companion computer keeps up only if each stage's
+calls fit their period. :class:`StageTimes` records every call's wall time
+(``time.perf_counter``) per stage and summarizes them: calls, total, mean, median, 99th
+percentile and worst [ms]. It only measures: nothing in the loop reads it, so lockstep runs stay
+deterministic (the figures are left out when runs are compared, see ``sitl.mission.WALL_KEYS``).
+"""
+
+from __future__ import annotations
+
+import time
+from array import array
+from collections.abc import Iterator
+from contextlib import contextmanager
+from typing import Any
+
+import numpy as np
+
+
+class StageTimes:
+    """Per-stage lists of call durations [s] (module docstring)."""
+
+    def __init__(self) -> None:
+        self._calls: dict[str, array] = {}
+
+    def add(self, stage: str, seconds: float) -> None:
+        """Record one call of ``stage`` that took ``seconds`` of wall time."""
+        calls = self._calls.get(stage)
+        if calls is None:
+            calls = self._calls[stage] = array("d")
+        calls.append(seconds)
+
+    @contextmanager
+    def stage(self, name: str) -> Iterator[None]:
+        """Time the ``with`` block as one call of stage ``name`` (also when it raises)."""
+        t0 = time.perf_counter()
+        try:
+            yield
+        finally:
+            self.add(name, time.perf_counter() - t0)
+
+    def total_s(self, stage: str) -> float:
+        """Wall time of all calls of ``stage`` [s] (0 if it never ran)."""
+        calls = self._calls.get(stage)
+        return float(sum(calls)) if calls is not None else 0.0
+
+    def summary(self) -> dict[str, dict[str, Any]]:
+        """For each stage, in the order first seen: ``calls``, ``total_s``, ``mean_ms``,
+        ``p50_ms``, ``p99_ms``, ``max_ms``."""
+        out: dict[str, dict[str, Any]] = {}
+        for name, calls in self._calls.items():
+            a = np.frombuffer(calls, dtype=float) if len(calls) else np.zeros(1)
+            out[name] = {
+                "calls": len(calls),
+                "total_s": float(a.sum()),
+                "mean_ms": 1e3 * float(a.mean()),
+                "p50_ms": 1e3 * float(np.percentile(a, 50)),
+                "p99_ms": 1e3 * float(np.percentile(a, 99)),
+                "max_ms": 1e3 * float(a.max()),
+            }
+        return out
+
+
+def format_summary(summary: dict[str, dict[str, Any]], wall_s: float | None = None) -> str:
+    """A plain-text table of :meth:`StageTimes.summary` (and each stage's share of
+    ``wall_s``, if given)."""
+    lines = [f"{'stage':<16} {'calls':>7} {'total [s]':>10} {'share':>6} {'mean':>8} "
+             f"{'p50':>8} {'p99':>8} {'max [ms]':>9}"]
+    for name, s in summary.items():
+        share = f"{100 * s['total_s'] / wall_s:5.1f}%" if wall_s else "     -"
+        lines.append(f"{name:<16} {s['calls']:>7d} {s['total_s']:>10.2f} {share:>6} "
+                     f"{s['mean_ms']:>8.2f} {s['p50_ms']:>8.2f} {s['p99_ms']:>8.2f} "
+                     f"{s['max_ms']:>9.2f}")
+    return "\n".join(lines)

@@ -1,0 +1,47 @@
+"""The per-stage wall-time figures (tacflight.timing)."""
+
+from __future__ import annotations
+
+import time
+
+import pytest
+
+from tacflight.timing import StageTimes, format_summary
+
+
+def test_summary_against_hand_computed_figures() -> None:
+    times = StageTimes()
+    for seconds in (0.001, 0.003, 0.002, 0.010):
+        times.add("mpc", seconds)
+    times.add("map", 0.5)
+    s = times.summary()
+    assert list(s) == ["mpc", "map"]  # in the order first seen
+    mpc = s["mpc"]
+    assert mpc["calls"] == 4
+    assert mpc["total_s"] == pytest.approx(0.016)
+    assert mpc["mean_ms"] == pytest.approx(4.0)
+    assert mpc["p50_ms"] == pytest.approx(2.5)  # between the two middle calls
+    assert mpc["p99_ms"] == pytest.approx(3.0 + 0.97 * 7.0)  # numpy's linear interpolation
+    assert mpc["max_ms"] == pytest.approx(10.0)
+    assert s["map"]["calls"] == 1 and s["map"]["p99_ms"] == pytest.approx(500.0)
+    assert times.total_s("mpc") == pytest.approx(0.016)
+    assert times.total_s("never") == 0.0
+
+
+def test_a_stage_is_timed_also_when_it_raises() -> None:
+    times = StageTimes()
+    with pytest.raises(RuntimeError), times.stage("replan"):
+        time.sleep(0.02)
+        raise RuntimeError("planner failed")
+    s = times.summary()["replan"]
+    assert s["calls"] == 1
+    assert s["total_s"] >= 0.02
+
+
+def test_format_summary_shows_each_stage_and_its_share() -> None:
+    times = StageTimes()
+    times.add("osqp", 0.25)
+    text = format_summary(times.summary(), wall_s=1.0)
+    line = next(row for row in text.splitlines() if row.startswith("osqp"))
+    assert "25.0%" in line and "250.00" in line
+    assert format_summary(times.summary()).splitlines()[1].split()[3] == "-"
