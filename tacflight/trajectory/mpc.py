@@ -178,6 +178,16 @@ _RHO_TOLERANCE = 3.0
 """ρ is changed only when the target is more than this factor away (each change refactors)."""
 _RHO_MIN, _RHO_MAX = 1e-6, 1e6
 """Clamp of the carried ρ (OSQP's own limits)."""
+_EPS_PRIM_INF = 1e-4
+"""OSQP's tolerance for its certificate of primal infeasibility, its default, stated. A looser
+one gives up infeasible QPs sooner but also certifies thin feasible ones as infeasible. QPs
+of missions replayed in sequence (the same warm starts and ρ): at 1e-3 the office's first
+90 s (tactical, 808 solves) spent 11,635 ADMM iterations in its 28 failures instead of
+43,315 (90,845 in all, against 128,525), but 3 QPs whose last iterate at the iteration limit
+had checked out failed instead; 2e-4 and 3e-4 still lost one on the warehouse (reckless,
+1,108 solves). And at 1e-3 the hover 6 cm outside a corridor face, which the first stride's
+widened face makes feasible (``corridor_start_tolerance_m``), is found infeasible: the very
+recovery that face is widened for."""
 
 
 class MpcInfeasible(RuntimeError):
@@ -629,6 +639,7 @@ class TacticalMpc:
         return {
             "eps_abs": self.params.osqp_eps_abs,
             "eps_rel": self.params.osqp_eps_rel,
+            "eps_prim_inf": _EPS_PRIM_INF,
             "max_iter": self.params.osqp_max_iter,
             "check_termination": 5,
             "alpha": 1.4,
