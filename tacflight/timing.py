@@ -46,14 +46,18 @@ class StageTimes:
         calls = self._calls.get(stage)
         return float(sum(calls)) if calls is not None else 0.0
 
-    def summary(self) -> dict[str, dict[str, Any]]:
+    def summary(self, last: int | None = None) -> dict[str, dict[str, Any]]:
         """For each stage, in the order first seen: ``calls``, ``total_s``, ``mean_ms``,
-        ``p50_ms``, ``p99_ms``, ``max_ms``."""
+        ``p50_ms``, ``p99_ms``, ``max_ms``; of every call, or of each stage's ``last`` calls.
+
+        Safe to call from another thread than the one recording (the daemon's telemetry): it
+        reads a copy of each list, taken under the GIL."""
         out: dict[str, dict[str, Any]] = {}
-        for name, calls in self._calls.items():
-            a = np.frombuffer(calls, dtype=float) if len(calls) else np.zeros(1)
+        for name, calls in list(self._calls.items()):
+            mine = calls[-last:] if last else calls[:]  # a copy: the recorder may append
+            a = np.frombuffer(mine, dtype=float) if len(mine) else np.zeros(1)
             out[name] = {
-                "calls": len(calls),
+                "calls": len(mine),
                 "total_s": float(a.sum()),
                 "mean_ms": 1e3 * float(a.mean()),
                 "p50_ms": 1e3 * float(np.percentile(a, 50)),

@@ -45,3 +45,15 @@ def test_format_summary_shows_each_stage_and_its_share() -> None:
     line = next(row for row in text.splitlines() if row.startswith("osqp"))
     assert "25.0%" in line and "250.00" in line
     assert format_summary(times.summary()).splitlines()[1].split()[3] == "-"
+
+
+def test_a_window_summarizes_each_stages_last_calls() -> None:
+    times = StageTimes()
+    for ms in range(1, 101):  # 1 ... 100 ms
+        times.add("mpc", ms / 1e3)
+    recent = times.summary(last=10)["mpc"]
+    assert recent["calls"] == 10
+    assert recent["mean_ms"] == pytest.approx(95.5)  # 91 ... 100
+    assert recent["max_ms"] == pytest.approx(100.0)
+    assert times.summary()["mpc"]["calls"] == 100
+    assert times.summary()["mpc"]["mean_ms"] == pytest.approx(50.5)

@@ -97,6 +97,10 @@ RESUME_MAX_AGE_S = 120.0
 FLIGHT_REPORT_PERIOD_S = 10.0
 """Period [s, wall] of the one-line flight report in the log."""
 
+TIMING_WINDOW_CALLS = 200
+"""The ``timing`` of the ``health`` telemetry and the flight report summarize each guidance
+stage's last this many calls (:mod:`tacflight.timing`): about 20 s of MPC solves."""
+
 KEYFRAME_PERIOD_S = 5.0
 """Period [s, wall] of the whole-map keyframes in the ``map`` telemetry."""
 
@@ -690,11 +694,14 @@ class FlightDaemon:
             target = what[1][0] if what[0] == "hold" else what[1].position_enu_m
             sent = f"{what[0]} {np.round(target, 2)}"
         end = None if g.path is None else np.round(g.path.points_enu_m[-1], 2)
+        timing = g.times.summary(last=TIMING_WINDOW_CALLS)
+        p99 = ", ".join(f"{name} {timing[name]['p99_ms']:.0f}" for name in ("mpc", "map", "replan")
+                        if name in timing) or "-"
         log.info("flight t=%.1f s: %s, guidance %s, pos %s, sending %s, goal %s, path end %s, "
-                 "plan age %.1f s", self.now_s(), self.phase.value, g.phase.value,
+                 "plan age %.1f s, p99 [ms] %s", self.now_s(), self.phase.value, g.phase.value,
                  None if state is None else np.round(state.position_enu_m, 2), sent,
                  None if g.goal_enu_m is None else np.round(g.goal_enu_m, 2), end,
-                 self._plan_age_s())
+                 self._plan_age_s(), p99)
 
     async def _reenter(self, g: Guidance, why: str) -> None:
         """Back to guidance control after a hold or pause: replan from where we are, holding
@@ -1003,6 +1010,7 @@ class FlightDaemon:
                 out[name] = stats.as_dict()
         if self.guidance is not None:
             out["guidance"] = self.guidance.counters.as_dict()
+            out["timing"] = self.guidance.times.summary(last=TIMING_WINDOW_CALLS)
         return out
 
     # ----------------------------------------------------------------------------------------

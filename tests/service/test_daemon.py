@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 
 from tacflight.service.checkpoint import checkpoint_path, load_checkpoint
-from tacflight.service.daemon import MissionPhase
+from tacflight.service.daemon import TIMING_WINDOW_CALLS, MissionPhase
 from tests.service.rig import Rig, running_daemon, wait_for, wait_for_log
 
 pytestmark = pytest.mark.slow
@@ -90,6 +90,11 @@ def test_setpoint_stream_holds_while_the_planner_is_slowed(tmp_path):
             # ... and the daemon held the vehicle: the planner had stopped answering.
             assert "planner not answering" in phases.reasons(), phases.seen
             assert d.counters.failsafes >= 1 and d.counters.resumes >= 1
+            # The health telemetry says what the guidance's stages took, over their last calls.
+            timing = d.health()["timing"]
+            assert 0 < timing["mpc"]["calls"] <= TIMING_WINDOW_CALLS
+            assert timing["map"]["calls"] > 0
+            assert timing["mpc"]["p50_ms"] <= timing["mpc"]["p99_ms"] <= timing["mpc"]["max_ms"]
 
     asyncio.run(scenario())
     rig.stop_processes()
