@@ -598,8 +598,15 @@ class VoxelMap:
 
     def _tables(self) -> tuple[np.ndarray, np.ndarray]:
         if self._sat[0] != self._version:
-            explored = summed_area(self._state != UNEXPLORED)
-            occupied = summed_area(self._state == OCCUPIED)
+            # Both tables from one: the occupied count in the high 32 bits, the explored count
+            # in the low ones (a count never exceeds the grid's < 2^31 voxels, so neither part
+            # carries into the other).
+            both = (self._state == OCCUPIED).astype(np.int64)
+            both <<= 32
+            both += self._state != UNEXPLORED
+            explored = summed_area(both)
+            occupied = explored >> 32
+            explored &= 0xFFFFFFFF
             explored.setflags(write=False)
             occupied.setflags(write=False)
             self._sat = (self._version, explored, occupied)
