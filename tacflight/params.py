@@ -257,7 +257,12 @@ class ExplorationParams:
     In (0, 1). Default 0.97 (the paper's)."""
     proximity_weight: float = 0.5
     """μ2: weight of the proximal partition's barycenter in eq. (1); 1 - μ2 goes to the
-    partition with the most unexplored voxels. 0 is greedy, 1 proximal. In [0, 1]. Default 0.5."""
+    partition with the most unexplored voxels. 1 is the paper's greedy selection (proximal),
+    0 its systematic one (most unexplored). In [0, 1]. Default 0.5."""
+    max_tie_fraction: float = 1.0
+    """Addition: P_max, the partition with the most unexplored voxels, is the nearest of those
+    with at least this fraction of the most (1: exact ties only, the paper's rule). In (0, 1].
+    Default 1."""
     min_half_edge_m: float = 0.4
     """μ3: a partition is split only while half its smallest edge is >= μ3 [m]. > 0.
     Default 0.4 (two voxels of 0.2 m)."""
@@ -284,6 +289,8 @@ class ExplorationParams:
         check_range("exploration.coverage_ratio", self.coverage_ratio, 0.0, 1.0,
                     lo_open=True, hi_open=True)
         check_range("exploration.proximity_weight", self.proximity_weight, 0.0, 1.0)
+        check_range("exploration.max_tie_fraction", self.max_tie_fraction, 0.0, 1.0,
+                    lo_open=True)
         check_positive("exploration.min_half_edge_m", self.min_half_edge_m)
         _check_int("exploration.split_min_explored_voxels", self.split_min_explored_voxels, 0,
                    MAX_INT32)

@@ -58,6 +58,7 @@ def test_loads_values_and_converts_ints_to_floats(tmp_path: Path) -> None:
         ("[map]\nlog_odds_miss = 0.4\n", "map.log_odds_miss"),
         ("[guidance]\nview_fov_fraction = 1.5\n", "guidance.view_fov_fraction"),
         ("[guidance]\nview_goals = 1\n", "guidance.view_goals"),
+        ("[exploration]\nmax_tie_fraction = 0\n", "exploration.max_tie_fraction"),
     ],
 )
 def test_bad_field_fails_with_its_name(tmp_path: Path, text: str, field: str) -> None:

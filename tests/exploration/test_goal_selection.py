@@ -93,6 +93,18 @@ def test_blend_point_in_an_explored_partition_falls_back_to_the_nearest_candidat
     assert x[0] == pytest.approx(mu2 * 1.5 + (1 - mu2) * 3.5)
 
 
+@pytest.mark.parametrize(("fraction", "expected"), [(1.0, 3), (0.8, 3), (0.5, 2), (0.2, 1)])
+def test_max_tie_fraction_takes_the_nearest_of_the_nearly_largest(fraction: float,
+                                                                  expected: int) -> None:
+    # Unexplored 0, 14, 34, 44 in boxes 1.5, 2.5 and 3.5 m ahead of a vehicle in box 0: the
+    # most is box 3's 44; at 0.5, box 2's 34 (>= 22) ties with it and is nearer; at 0.2, box
+    # 1's 14 (>= 8.8) too. The paper's rule (1) takes box 3.
+    part = row_partition([64, 50, 30, 20])
+    params = ExplorationParams(proximity_weight=0.0, max_tie_fraction=fraction)
+    index, _, i_max, _, _ = choose_partition(part, np.ones(4, bool), params, POSITION, AHEAD)
+    assert i_max == index == expected
+
+
 def test_inaccessible_partitions_are_never_goals() -> None:
     part = row_partition(EXPLORED)
     accessible = np.array([True, True, True, False])
