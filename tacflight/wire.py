@@ -59,7 +59,7 @@ OpenCV optical frame (x right, y down, z forward) composes them with the constan
 Pixel values: depth in metres along the optical axis (not the range along the ray). float32:
 NaN means no return within max_range_m, 0 means no data (too close, invalid); a reader takes
 +inf as no return and negative values as no data. uint16: 0 means no data, 65535 no return,
-any other value v is v * depth_scale_m metres.
+any other value v is v * depth_scale_m metres (read as no return if that exceeds float32).
 
 Version policy: a change a reader of an earlier version could misread gets a new version
 number (version 2 added the header CRC and moved the payload); an addition a reader can skip
@@ -404,8 +404,11 @@ def decode_depth_frame(data: bytes | bytearray | memoryview) -> DepthFrameMessag
     else:
         if not (math.isfinite(scale) and scale > 0.0):
             raise ValueError(f"depth frame depth_scale_m must be finite and > 0, got {scale!r}")
-        depth = (raw.astype(np.float64) * scale).astype(np.float32)
-        depth[raw == UINT16_NO_RETURN] = np.nan
+        with np.errstate(over="ignore"):
+            depth = (raw.astype(np.float64) * scale).astype(np.float32)
+        # A depth beyond float32 (a huge depth_scale_m) is no return, as +inf in a float32
+        # frame; it would otherwise reach the map as an infinite range.
+        depth[(raw == UINT16_NO_RETURN) | np.isinf(depth)] = np.nan
     return DepthFrameMessage(depth_m=depth, stamp_us=int(stamp_us), sequence=int(sequence),
                              intrinsics=intrinsics, camera_to_body_translation_m=translation,
                              camera_to_body_quat_wxyz=quat)

@@ -166,6 +166,23 @@ def test_uint16_round_trip_quantizes_to_the_scale():
     assert out.depth_m[1, 2] == 0.0 and out.depth_m[3, 3] == 0.0
 
 
+def test_a_uint16_depth_beyond_float32_decodes_as_no_return():
+    # A header whose depth_scale_m is finite but huge: 5 units are 5e300 m, more than a
+    # float32 holds. The pixel is no return (NaN), not an infinite depth, and no warning.
+    import warnings
+
+    m = message()
+    data = _patched(wire.encode_depth_frame(m, dtype=wire.DTYPE_UINT16, depth_scale_m=1.0),
+                    88, "<d", 1e300)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        out = wire.decode_depth_frame(data)
+    assert not np.isinf(out.depth_m).any()
+    units = np.frombuffer(data[_header_size(data):], dtype="<u2").reshape(m.depth_m.shape)
+    assert np.isnan(out.depth_m[(units > 0) & (units < wire.UINT16_NO_RETURN)]).all()
+    assert (out.depth_m[units == 0] == 0.0).all()
+
+
 def test_to_depth_frame_recovers_the_camera_params():
     camera = CameraParams(width_px=160, height_px=120, hfov_deg=87.0, min_range_m=0.3,
                           max_range_m=6.0)
