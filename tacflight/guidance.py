@@ -166,11 +166,12 @@ class Guidance:
     ``map_bounds``). ``map_bounds``: (min (3,), max (3,)) of the map volume V, ENU [m].
     ``home_enu_m``: (3,) the hover point above the take-off spot [m]: take-off climbs to it,
     the mission returns to it and lands below it. ``goal_source``: the goal selector
-    (default Algorithm 1 on ``config.exploration``).
+    (default Algorithm 1 on ``config.exploration``). ``timing_keep``: how many of each stage's
+    latest call times :attr:`times` holds (None: all; a daemon bounds it).
     """
 
     def __init__(self, config: Config, map_bounds: tuple[Any, Any], home_enu_m: Any,
-                 goal_source: GoalSource | None = None) -> None:
+                 goal_source: GoalSource | None = None, timing_keep: int | None = None) -> None:
         self.config = config
         self.params = config.guidance
         lo, hi = map_bounds
@@ -180,11 +181,12 @@ class Guidance:
                                   else GoalSelector(config.exploration, self.map.grid,
                                                     _view_cone(config)))
         self.mpc = TacticalMpc(config.trajectory, config.vehicle)
-        self.times = StageTimes()
-        """Wall time of each stage's calls (:mod:`tacflight.timing`): ``map`` (a frame's
-        integration), ``replan`` (a replanning tick, of which ``map_to_planner``,
-        ``goal_selection`` and ``path``), ``mpc`` (a solve; ``mpc_infeasible`` again for those
-        that found nothing) and ``osqp`` (OSQP's update and solve calls in it)."""
+        self.times = StageTimes(keep=timing_keep)
+        """Wall time of each stage's calls (:mod:`tacflight.timing`; each stage's latest
+        ``timing_keep`` calls are held, or all): ``map`` (a frame's integration), ``replan``
+        (a replanning tick, of which ``map_to_planner``, ``goal_selection`` and ``path``),
+        ``mpc`` (a solve; ``mpc_infeasible`` again for those that found nothing) and ``osqp``
+        (OSQP's update and solve calls in it)."""
         self.mpc.times = self.times
         self.home_enu_m = np.asarray(home_enu_m, dtype=float).copy()
         if self.home_enu_m.shape != (3,) or not np.all(np.isfinite(self.home_enu_m)):

@@ -3,9 +3,10 @@
 The guidance runs its stages at their own rates (map integration at the camera rate, the MPC
 every period, replanning on map change); a companion computer keeps up only if each stage's
 calls fit their period. :class:`StageTimes` records every call's wall time
-(``time.perf_counter``) per stage and summarizes them: calls, total, mean, median, 99th
-percentile and worst [ms]. It only measures: nothing in the loop reads it, so lockstep runs stay
-deterministic (the figures are left out when runs are compared, see ``sitl.mission.WALL_KEYS``).
+(``time.perf_counter``) per stage and summarizes them: calls, total, mean, and the median,
+99th percentile and worst [ms] of the latest calls (all of them, or a window). It only
+measures: nothing in the loop reads it, so lockstep runs stay deterministic (the figures are
+left out when runs are compared, see ``sitl.mission.WALL_KEYS``).
 """
 
 from __future__ import annotations
@@ -20,17 +21,29 @@ import numpy as np
 
 
 class StageTimes:
-    """Per-stage lists of call durations [s] (module docstring)."""
+    """Per-stage call durations [s] (module docstring). ``keep``: hold only each stage's latest
+    ``keep`` to ``2 keep`` calls (a daemon flies for hours); None: all of them. The counts and
+    totals are of every call either way."""
 
-    def __init__(self) -> None:
+    def __init__(self, keep: int | None = None) -> None:
+        if keep is not None and keep < 1:
+            raise ValueError(f"keep must be None or >= 1, got {keep!r}")
+        self.keep = keep
         self._calls: dict[str, array] = {}
+        self._totals: dict[str, list[float]] = {}  # stage: [calls, total_s]
 
     def add(self, stage: str, seconds: float) -> None:
         """Record one call of ``stage`` that took ``seconds`` of wall time."""
         calls = self._calls.get(stage)
         if calls is None:
             calls = self._calls[stage] = array("d")
+            self._totals[stage] = [0, 0.0]
         calls.append(seconds)
+        totals = self._totals[stage]
+        totals[0] += 1
+        totals[1] += seconds
+        if self.keep is not None and len(calls) >= 2 * self.keep:
+            del calls[: len(calls) - self.keep]
 
     @contextmanager
     def stage(self, name: str) -> Iterator[None]:
@@ -43,23 +56,26 @@ class StageTimes:
 
     def total_s(self, stage: str) -> float:
         """Wall time of all calls of ``stage`` [s] (0 if it never ran)."""
-        calls = self._calls.get(stage)
-        return float(sum(calls)) if calls is not None else 0.0
+        totals = self._totals.get(stage)
+        return float(totals[1]) if totals is not None else 0.0
 
     def summary(self, last: int | None = None) -> dict[str, dict[str, Any]]:
-        """For each stage, in the order first seen: ``calls``, ``total_s``, ``mean_ms``,
-        ``p50_ms``, ``p99_ms``, ``max_ms``; of every call, or of each stage's ``last`` calls.
+        """For each stage, in the order first seen: ``calls``, ``total_s`` and ``mean_ms`` of
+        every call; ``p50_ms``, ``p99_ms`` and ``max_ms`` of its ``window_calls`` latest ones
+        (``last``, or all that are held).
 
         Safe to call from another thread than the one recording (the daemon's telemetry): it
         reads a copy of each list, taken under the GIL."""
         out: dict[str, dict[str, Any]] = {}
         for name, calls in list(self._calls.items()):
             mine = calls[-last:] if last else calls[:]  # a copy: the recorder may append
+            n, total = self._totals[name]
             a = np.frombuffer(mine, dtype=float) if len(mine) else np.zeros(1)
             out[name] = {
-                "calls": len(mine),
-                "total_s": float(a.sum()),
-                "mean_ms": 1e3 * float(a.mean()),
+                "calls": int(n),
+                "total_s": float(total),
+                "mean_ms": 1e3 * float(total) / max(1, int(n)),
+                "window_calls": len(mine),
                 "p50_ms": 1e3 * float(np.percentile(a, 50)),
                 "p99_ms": 1e3 * float(np.percentile(a, 99)),
                 "max_ms": 1e3 * float(a.max()),

@@ -47,13 +47,28 @@ def test_format_summary_shows_each_stage_and_its_share() -> None:
     assert format_summary(times.summary()).splitlines()[1].split()[3] == "-"
 
 
-def test_a_window_summarizes_each_stages_last_calls() -> None:
+def test_a_window_takes_the_percentiles_of_the_last_calls_and_totals_of_all() -> None:
     times = StageTimes()
     for ms in range(1, 101):  # 1 ... 100 ms
         times.add("mpc", ms / 1e3)
     recent = times.summary(last=10)["mpc"]
-    assert recent["calls"] == 10
-    assert recent["mean_ms"] == pytest.approx(95.5)  # 91 ... 100
+    assert recent["window_calls"] == 10
+    assert recent["p50_ms"] == pytest.approx(95.5)  # of 91 ... 100
     assert recent["max_ms"] == pytest.approx(100.0)
-    assert times.summary()["mpc"]["calls"] == 100
-    assert times.summary()["mpc"]["mean_ms"] == pytest.approx(50.5)
+    assert recent["calls"] == 100 and recent["mean_ms"] == pytest.approx(50.5)  # of all
+    everything = times.summary()["mpc"]
+    assert everything["window_calls"] == 100 and everything["p50_ms"] == pytest.approx(50.5)
+
+
+def test_keep_bounds_what_is_held_not_the_counts() -> None:
+    times = StageTimes(keep=5)
+    for ms in range(1, 101):
+        times.add("map", ms / 1e3)
+    s = times.summary()["map"]
+    assert 5 <= s["window_calls"] < 10  # trimmed to the latest 5 once it holds 10
+    assert s["max_ms"] == pytest.approx(100.0)
+    assert s["calls"] == 100 and s["total_s"] == pytest.approx(5.05)
+    assert times.total_s("map") == pytest.approx(5.05)
+    assert times.summary(last=5)["map"]["p50_ms"] == pytest.approx(98.0)
+    with pytest.raises(ValueError, match="keep"):
+        StageTimes(keep=0)

@@ -98,8 +98,10 @@ FLIGHT_REPORT_PERIOD_S = 10.0
 """Period [s, wall] of the one-line flight report in the log."""
 
 TIMING_WINDOW_CALLS = 200
-"""The ``timing`` of the ``health`` telemetry and the flight report summarize each guidance
-stage's last this many calls (:mod:`tacflight.timing`): about 20 s of MPC solves."""
+"""The ``timing`` of the ``health`` telemetry and the flight report give the percentiles of
+each guidance stage's last this many calls (:mod:`tacflight.timing`; about 20 s of MPC
+solves), and the guidance holds no more than twice as many (its memory stays bounded over a
+long flight); counts and totals are of the whole flight."""
 
 KEYFRAME_PERIOD_S = 5.0
 """Period [s, wall] of the whole-map keyframes in the ``map`` telemetry."""
@@ -402,7 +404,8 @@ class FlightDaemon:
 
     def _new_guidance(self, home: np.ndarray) -> Guidance:
         sp = self.sp
-        return Guidance(self.config.core, (sp.map_min_m, sp.map_max_m), home)
+        return Guidance(self.config.core, (sp.map_min_m, sp.map_max_m), home,
+                        timing_keep=TIMING_WINDOW_CALLS)
 
     async def _arm_and_take_off(self) -> bool:
         link = self._link

@@ -90,9 +90,11 @@ def test_setpoint_stream_holds_while_the_planner_is_slowed(tmp_path):
             # ... and the daemon held the vehicle: the planner had stopped answering.
             assert "planner not answering" in phases.reasons(), phases.seen
             assert d.counters.failsafes >= 1 and d.counters.resumes >= 1
-            # The health telemetry says what the guidance's stages took, over their last calls.
+            # The health telemetry says what the guidance's stages took: the percentiles of
+            # their last calls, the counts of all.
             timing = d.health()["timing"]
-            assert 0 < timing["mpc"]["calls"] <= TIMING_WINDOW_CALLS
+            assert 0 < timing["mpc"]["window_calls"] <= TIMING_WINDOW_CALLS
+            assert timing["mpc"]["calls"] >= timing["mpc"]["window_calls"]
             assert timing["map"]["calls"] > 0
             assert timing["mpc"]["p50_ms"] <= timing["mpc"]["p99_ms"] <= timing["mpc"]["max_ms"]
 
