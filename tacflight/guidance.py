@@ -73,6 +73,10 @@ MAP_FORMAT_VERSION = 1
 _MAX_INFEASIBLE_IN_A_ROW = 3
 """MPC failures in a row after which the path is replanned from where the vehicle is."""
 
+RECOVERY_SPEED_M_S = 0.1
+"""The last solve before a path is given up gets ``trajectory.osqp_recovery_max_iter``
+iterations if the vehicle moves slower than this [m/s] (it holds: there is time)."""
+
 LOOK_START_SPEED_M_S = 0.2
 """A turn on the spot to face a viewpoint's target starts only below this speed [m/s]: the
 turn holds the position where it starts, and a position step under a vehicle still at speed
@@ -151,6 +155,9 @@ class GuidanceCounters:
     mpc_corridor_retries: int = 0
     """MPC solves retried with the corridors of a slower clock
     (``trajectory.corridor_lag``)."""
+    mpc_recovery_solves: int = 0
+    """MPC solves retried with ``trajectory.osqp_recovery_max_iter`` iterations (the vehicle at
+    rest, the path about to be given up)."""
     mpc_ticks_skipped: int = 0
     """MPC ticks not solved because a later one was already due (the caller fell behind)."""
 
@@ -939,6 +946,19 @@ class Guidance:
             sol = self._follower.plan(t, chi0, self._obstacles, limit)
         except MpcInfeasible:
             sol = None
+            if (self._infeasible_run + 1 >= _MAX_INFEASIBLE_IN_A_ROW
+                    and float(np.linalg.norm(state.vel_enu_m_s)) < RECOVERY_SPEED_M_S):
+                # The path is about to be given up, and the vehicle holds at rest: a hard QP
+                # (feasible, but slow to converge: a start just outside a corridor face) gets
+                # one patient try, so the same path, replanned, does not fail for ever.
+                self.counters.mpc_recovery_solves += 1
+                tp = self.config.trajectory
+                try:
+                    sol = self._follower.plan(t, chi0, self._obstacles, limit,
+                                              max_iter=max(tp.osqp_recovery_max_iter,
+                                                           tp.osqp_max_iter))
+                except MpcInfeasible:
+                    sol = None
         spent = time.perf_counter() - t0
         self.times.add("mpc", spent)
         if sol is None:

@@ -622,6 +622,14 @@ class TrajectoryParams:
     1e-3, 0.22 s with 4000 and 1e-4 (a soak running beside the latter). 1000 fails hard
     braking solves under a 0.3 s tracking lag that converge at 1,600-2,000 iterations. An
     iteration count, not OSQP's time limit, so lockstep missions stay reproducible."""
+    osqp_recovery_max_iter: int = 20000
+    """OSQP's iteration limit for the guidance's recovery solve: when the MPC has failed
+    several times in a row with the vehicle at rest (it holds, so a slow solve costs compute
+    only), the last try gets this many iterations before the path is given up. Generated
+    world 5 (reckless, max_tie_fraction 0.25) hovered from 392 s to the 1,800 s timeout 0.59 m
+    above the floor: every solve ended at 2,000 iterations with a first-stride corridor face
+    broken by 3 cm, and every replan gave the same path; the QP was feasible and OSQP solved it
+    in 13,715. Integer in [1, 10^6] (below ``osqp_max_iter``, that is used). Default 20000."""
     weight_update_tolerance: float = 0.1
     """The time-varying weights of (20)-(23) (g_barrier⁻¹ and the blend of (22)) are evaluated
     every solve, but handed to OSQP (which then refactors its KKT matrix) only when one of them
@@ -707,6 +715,8 @@ class TrajectoryParams:
         check_positive(f"{p}.osqp_eps_abs", self.osqp_eps_abs)
         check_positive(f"{p}.osqp_eps_rel", self.osqp_eps_rel)
         _check_int(f"{p}.osqp_max_iter", self.osqp_max_iter, 1, MAX_OSQP_ITER)
+        _check_int(f"{p}.osqp_recovery_max_iter", self.osqp_recovery_max_iter, 1,
+                   MAX_OSQP_ITER)
         check_nonnegative(f"{p}.weight_update_tolerance", self.weight_update_tolerance)
 
     @property

@@ -91,6 +91,40 @@ def test_takeoff_climbs_scans_then_explores() -> None:
     assert "explore" in g.events
 
 
+def test_at_rest_the_last_try_before_giving_up_a_path_gets_more_iterations(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    # Solves that fail at the usual iteration limit but not with the recovery's: the first
+    # two failures fly on along the last solution; the third, with the vehicle at rest, is
+    # retried once with trajectory.osqp_recovery_max_iter, and its plan is flown instead of a
+    # hold and a replan (generated world 5 hovered for ever without it).
+    g = _guidance(goal_source=_FixedGoals([np.array([4.0, 2.0, 1.2])]))
+    t = _fly_to_explore(g)
+    g.step(t, _state(t, HOME))
+    last = g.solution
+    assert last is not None
+    real_plan = g.mpc.plan
+    limits: list[object] = []
+
+    def slow_to_converge(*args: object, max_iter: object = None, **kwargs: object) -> object:
+        limits.append(max_iter)
+        if max_iter is None:
+            raise MpcInfeasible("iteration limit")
+        return real_plan(*args, max_iter=max_iter, **kwargs)  # type: ignore[arg-type]
+
+    monkeypatch.setattr(g.mpc, "plan", slow_to_converge)
+    period = g.config.trajectory.replan_period_s
+    for k in (1, 2):
+        tk = t + k * period
+        g.step(tk, _state(tk, last.state_at(tk)[0:3]))
+    assert g.counters.mpc_kept_last == 2 and g.counters.mpc_recovery_solves == 0
+    t3 = t + 3 * period
+    g.step(t3, _state(t3, last.state_at(t3)[0:3]))
+    assert g.counters.mpc_recovery_solves == 1
+    assert limits[-2:] == [None, g.config.trajectory.osqp_recovery_max_iter]
+    assert g.phase is not Phase.HOLD and g.solution is not last
+    assert g.counters.mpc_infeasible == 2  # the retried one found a trajectory
+
+
 def test_mpc_infeasible_brakes_to_a_stop_and_holds(monkeypatch: pytest.MonkeyPatch) -> None:
     # MpcInfeasible while moving at 1.2 m/s along x: the setpoints brake along -x at the MPC's
     # acceleration limit (position, velocity and acceleration feed-forward) and then hold at

@@ -699,7 +699,8 @@ class TacticalMpc:
         raise error
 
     def plan(self, t_s: float, chi0: np.ndarray, path: WaypointPath, progress_m: float,
-             obstacles: ObstacleQuery, limit_m: float | None = None) -> MpcSolution:
+             obstacles: ObstacleQuery, limit_m: float | None = None,
+             max_iter: int | None = None) -> MpcSolution:
         """Solve the MPC from state ``chi0`` at time ``t_s`` [s] along ``path``.
 
         ``chi0``: (14,) χ world ENU (r, ṙ, r̈, r⁽³⁾, ψ, ψ̇). ``progress_m``: s >= 0, the arc
@@ -708,7 +709,8 @@ class TacticalMpc:
         ``obstacles``: the map (a :class:`tacflight.mapping.VoxelMap` or any
         :class:`ObstacleQuery`). ``limit_m``: the path counts as ending at this arc length
         (addition: the guidance stops short of unseen space), so a horizon that reaches it
-        ends there at rest, as at the path's end. Raises :class:`MpcInfeasible` when no
+        ends there at rest, as at the path's end. ``max_iter``: OSQP's iteration limit for
+        this solve only (default ``osqp_max_iter``). Raises :class:`MpcInfeasible` when no
         trajectory is found, ``ValueError`` for malformed input.
         """
         p = self.params
@@ -808,7 +810,7 @@ class TacticalMpc:
         push = push or self._solver is None
         if push:
             self.n_weight_updates += 1
-        res, rho_used = self._solve_qp(q, lo_b, hi_b, push, x_ws, y_ws)
+        res, rho_used = self._solve_qp(q, lo_b, hi_b, push, x_ws, y_ws, max_iter)
         checked = self._check(res, x0, lo_b, hi_b)
         corridors_lagged = False
         if isinstance(checked, MpcInfeasible) and p.corridor_lag > 0.0:
@@ -821,7 +823,7 @@ class TacticalMpc:
             lo_l, hi_l = self._bounds(x0, lagged, lag_step, terminal, acc_end, at_end)
             if not (np.array_equal(lo_l, lo_b) and np.array_equal(hi_l, hi_b)):
                 self.n_corridor_retries += 1
-                retry, rho_retry = self._solve_qp(q, lo_l, hi_l, False, x_ws, y_ws)
+                retry, rho_retry = self._solve_qp(q, lo_l, hi_l, False, x_ws, y_ws, max_iter)
                 checked_retry = self._check(retry, x0, lo_l, hi_l)
                 if not isinstance(checked_retry, MpcInfeasible):
                     res, rho_used, checked = retry, rho_retry, checked_retry
@@ -972,10 +974,12 @@ class TacticalMpc:
         return corridors, step_corridor
 
     def _solve_qp(self, q: np.ndarray, lo_b: np.ndarray, hi_b: np.ndarray, push: bool,
-                  x_ws: np.ndarray | None, y_ws: np.ndarray | None) -> tuple[Any, float]:
+                  x_ws: np.ndarray | None, y_ws: np.ndarray | None,
+                  max_iter: int | None = None) -> tuple[Any, float]:
         """One OSQP solve with this q, l, u (and the held weights if ``push``), warm-started
-        from (``x_ws``, ``y_ws``) or from zeros: OSQP's result and the ρ it started with (NaN
-        if unknown)."""
+        from (``x_ws``, ``y_ws``) or from zeros, with OSQP's iteration limit ``max_iter`` for
+        this solve (None: ``osqp_max_iter``): OSQP's result and the ρ it started with (NaN if
+        unknown)."""
         t0 = time.perf_counter()
         if self._solver is None:
             self._solver = osqp.OSQP()
@@ -993,7 +997,13 @@ class TacticalMpc:
         else:
             self._solver.warm_start(x=np.zeros(self.n_vars), y=np.zeros(self.n_rows))
         rho_used = math.nan if self._rho is None else self._rho
-        res = self._solver.solve(raise_error=False)
+        if max_iter is not None:
+            self._solver.update_settings(max_iter=int(max_iter))
+        try:
+            res = self._solver.solve(raise_error=False)
+        finally:
+            if max_iter is not None:
+                self._solver.update_settings(max_iter=self.params.osqp_max_iter)
         if self.times is not None:
             self.times.add("osqp", time.perf_counter() - t0)
         if int(getattr(res.info, "rho_updates", 0)) > 0:
@@ -1189,11 +1199,11 @@ class PathFollower:
         return float(clock.s_at(tau))
 
     def plan(self, t_s: float, chi0: np.ndarray, obstacles: ObstacleQuery,
-             limit_m: float | None = None) -> MpcSolution:
+             limit_m: float | None = None, max_iter: int | None = None) -> MpcSolution:
         """:meth:`TacticalMpc.plan` at the progress due at ``t_s``. With ``limit_m`` [m] the
         path counts as ending there; progress due beyond it is held at it, or at the progress
         of the previous plan if the limit lies behind that (the clock stops, never runs back,
-        and runs on once the limit moves on)."""
+        and runs on once the limit moves on). ``max_iter``: as for :meth:`TacticalMpc.plan`."""
         s = self.progress_at(t_s)
         self.limited = False
         if limit_m is not None and s > limit_m:
@@ -1204,7 +1214,8 @@ class PathFollower:
             limit_m = max(float(limit_m), s)
             self.limited = True
         self._last_s = s
-        sol = self.mpc.plan(t_s, chi0, self.path, s, obstacles, limit_m=limit_m)
+        sol = self.mpc.plan(t_s, chi0, self.path, s, obstacles, limit_m=limit_m,
+                            max_iter=max_iter)
         if sol.corridors_lagged:
             # The plan keeps to the corridors of a clock slower by 1 + corridor_lag: until
             # the next plan, the clock runs that much slower too, so the next one starts

@@ -371,6 +371,19 @@ def test_an_iterate_at_the_iteration_limit_is_used_only_if_it_checks_out() -> No
         TacticalMpc(params, VEHICLE).plan(0.0, chi0, path, 0.0, PointObstacles([]))
 
 
+def test_an_iteration_limit_for_one_solve_only() -> None:
+    # A limit of 1 iteration fails; the same MPC with 2,000 for one solve plans, and OSQP is
+    # back at the configured limit after it.
+    path = WaypointPath(np.array([[0.0, 0.0, 1.2], [5.0, 0.0, 1.2]]))
+    chi0 = chi_from_kinematics([0, 0, 1.2])
+    mpc = TacticalMpc(dataclasses.replace(TACTICAL, osqp_max_iter=1), VEHICLE)
+    with pytest.raises(MpcInfeasible, match="iteration limit"):
+        mpc.plan(0.0, chi0, path, 0.0, PointObstacles([]))
+    sol = mpc.plan(0.0, chi0, path, 0.0, PointObstacles([]), max_iter=2000)
+    assert 1 < sol.info.iterations <= 2000
+    assert mpc._solver is not None and mpc._solver.settings.max_iter == 1
+
+
 def test_path_through_an_obstacle_raises_mpc_infeasible() -> None:
     path = WaypointPath(np.array([[0.0, 0.0, 1.2], [4.0, 0.0, 1.2]]))
     block = PointObstacles(np.array([[1.0, 0.0, 1.2]]))
