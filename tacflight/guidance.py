@@ -193,8 +193,7 @@ class Guidance:
         ``timing_keep`` calls are held, or all): ``map`` (a frame's integration), ``replan``
         (a replanning tick, of which ``map_to_planner``, ``goal_selection`` and ``path``),
         ``mpc`` (a solve; ``mpc_infeasible`` again for those that found nothing) and ``osqp``
-        (OSQP's update and solve calls in it)."""
-        self.mpc.times = self.times
+        (OSQP's run time of the solves in it, as OSQP reports it)."""
         self.home_enu_m = np.asarray(home_enu_m, dtype=float).copy()
         if self.home_enu_m.shape != (3,) or not np.all(np.isfinite(self.home_enu_m)):
             raise ValueError(f"home_enu_m must be 3 finite numbers, got {home_enu_m!r}")
@@ -267,14 +266,12 @@ class Guidance:
         obstacle near the current path brings the next replanning tick forward to the next
         :meth:`step`.
         """
-        t0 = time.perf_counter()
-        try:
-            update = self.map.integrate(frame, pose)
-        except ValueError:
-            self.counters.bad_frames += 1
-            return
-        finally:
-            self.times.add("map", time.perf_counter() - t0)
+        with self.times.stage("map"):
+            try:
+                update = self.map.integrate(frame, pose)
+            except ValueError:
+                self.counters.bad_frames += 1
+                return
         self.counters.frames += 1
         added, removed = update.occupied_added, update.occupied_removed
         if added.size or removed.size:
@@ -942,23 +939,15 @@ class Guidance:
                 self.counters.blind_holds += 1
                 limit = blind if limit is None else min(limit, blind)
         t0 = time.perf_counter()
-        try:
-            sol = self._follower.plan(t, chi0, self._obstacles, limit)
-        except MpcInfeasible:
-            sol = None
-            if (self._infeasible_run + 1 >= _MAX_INFEASIBLE_IN_A_ROW
-                    and float(np.linalg.norm(state.vel_enu_m_s)) < RECOVERY_SPEED_M_S):
-                # The path is about to be given up, and the vehicle holds at rest: a hard QP
-                # (feasible, but slow to converge: a start just outside a corridor face) gets
-                # one patient try, so the same path, replanned, does not fail for ever.
-                self.counters.mpc_recovery_solves += 1
-                tp = self.config.trajectory
-                try:
-                    sol = self._follower.plan(t, chi0, self._obstacles, limit,
-                                              max_iter=max(tp.osqp_recovery_max_iter,
-                                                           tp.osqp_max_iter))
-                except MpcInfeasible:
-                    sol = None
+        sol = self._solve(t, chi0, limit)
+        if (sol is None and self._infeasible_run + 1 >= _MAX_INFEASIBLE_IN_A_ROW
+                and float(np.linalg.norm(state.vel_enu_m_s)) < RECOVERY_SPEED_M_S):
+            # The path is about to be given up, and the vehicle holds at rest: a hard QP
+            # (feasible, but slow to converge: a start just outside a corridor face) gets one
+            # patient try, so the same path, replanned, does not fail for ever.
+            self.counters.mpc_recovery_solves += 1
+            tp = self.config.trajectory
+            sol = self._solve(t, chi0, limit, max(tp.osqp_recovery_max_iter, tp.osqp_max_iter))
         spent = time.perf_counter() - t0
         self.times.add("mpc", spent)
         if sol is None:
@@ -1007,6 +996,19 @@ class Guidance:
                                         duration_s=self._period + 1e-9)
         self._pred = sol.state_at(t + self._period)
         self._pred_t = t + self._period
+
+    def _solve(self, t: float, chi0: np.ndarray, limit: float | None,
+               max_iter: int | None = None) -> MpcSolution | None:
+        """One MPC plan along the follower's path (None: infeasible); OSQP's own run time of
+        its solves goes to :attr:`times` as stage ``osqp``."""
+        assert self._follower is not None
+        try:
+            return self._follower.plan(t, chi0, self._obstacles, limit, max_iter=max_iter)
+        except MpcInfeasible:
+            return None
+        finally:
+            if self.mpc.last_osqp_s is not None:
+                self.times.add("osqp", self.mpc.last_osqp_s)
 
     def _phase_flying(self) -> bool:
         return self.phase in (Phase.EXPLORE, Phase.RETURN)

@@ -234,8 +234,7 @@ def max_unexplored_index(part: Partition, mask: np.ndarray, position_m: np.ndarr
     if idx.size == 0:
         return -1
     unexplored = part.unexplored[idx]
-    top = unexplored.max()
-    best = idx[unexplored >= top if tie_fraction >= 1.0 else unexplored >= tie_fraction * top]
+    best = idx[unexplored >= tie_fraction * unexplored.max()]  # 1.0: the exact ties
     dist = np.linalg.norm(part.barycenters_m[best] - np.asarray(position_m, dtype=float), axis=1)
     return int(best[int(np.argmin(dist))])
 

@@ -98,7 +98,6 @@ for the boundary conditions at step N) raise :class:`MpcInfeasible`.
 from __future__ import annotations
 
 import math
-import time
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -108,7 +107,6 @@ import scipy.sparse as sp
 
 from tacflight.messages import Setpoint, quat_from_euler
 from tacflight.params import TrajectoryParams, VehicleParams
-from tacflight.timing import StageTimes
 from tacflight.trajectory.corridor import (
     Corridor,
     CorridorError,
@@ -434,9 +432,9 @@ class TacticalMpc:
         """Solves attempted."""
         self.n_corridor_retries = 0
         """Solves retried with the corridors of a slower clock (``corridor_lag``)."""
-        self.times: StageTimes | None = None
-        """If set, each solve's OSQP calls (setup or update, warm start, solve) are timed in
-        it as stage ``osqp``."""
+        self.last_osqp_s: float | None = None
+        """OSQP's own run time [s] (setup or update, and solve, as OSQP reports it) of the
+        last :meth:`plan`'s solves; None if it posed no QP."""
         self._build_structure()
 
     # ----------------------------------------------------------------------------------------
@@ -713,6 +711,7 @@ class TacticalMpc:
         this solve only (default ``osqp_max_iter``). Raises :class:`MpcInfeasible` when no
         trajectory is found, ``ValueError`` for malformed input.
         """
+        self.last_osqp_s = None
         p = self.params
         n_steps, nu_s = self.n_steps, p.path_stride
         chi0 = np.asarray(chi0, dtype=float)
@@ -980,7 +979,6 @@ class TacticalMpc:
         from (``x_ws``, ``y_ws``) or from zeros, with OSQP's iteration limit ``max_iter`` for
         this solve (None: ``osqp_max_iter``): OSQP's result and the ρ it started with (NaN if
         unknown)."""
-        t0 = time.perf_counter()
         if self._solver is None:
             self._solver = osqp.OSQP()
             self._solver.setup(self._p_csc(), q, self._a_matrix, lo_b, hi_b,
@@ -1004,8 +1002,7 @@ class TacticalMpc:
         finally:
             if max_iter is not None:
                 self._solver.update_settings(max_iter=self.params.osqp_max_iter)
-        if self.times is not None:
-            self.times.add("osqp", time.perf_counter() - t0)
+        self.last_osqp_s = (self.last_osqp_s or 0.0) + float(getattr(res.info, "run_time", 0.0))
         if int(getattr(res.info, "rho_updates", 0)) > 0:
             self._rho = None  # OSQP moved ρ itself, to a value it does not report
         return res, rho_used

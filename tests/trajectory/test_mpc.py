@@ -392,6 +392,24 @@ def test_path_through_an_obstacle_raises_mpc_infeasible() -> None:
                                             block)
 
 
+def test_a_plan_reports_osqps_own_run_time_of_its_solves() -> None:
+    # What the guidance's `osqp` timing stage records: OSQP's reported run time of the plan's
+    # solves (setup and solve the first time, update and solve after), None without a QP.
+    path = WaypointPath(np.array([[0.0, 0.0, 1.2], [4.0, 0.0, 1.2]]))
+    mpc = TacticalMpc(TACTICAL, VEHICLE)
+    assert mpc.last_osqp_s is None
+    first = mpc.plan(0.0, chi_from_kinematics([0, 0, 1.2]), path, 0.0, PointObstacles([]))
+    assert mpc.last_osqp_s == pytest.approx(first.info.setup_time_s + first.info.solve_time_s,
+                                            rel=0.05)
+    second = mpc.plan(0.1, first.state_at(0.1), path, 0.1, PointObstacles([]))
+    assert mpc.last_osqp_s == pytest.approx(second.info.update_time_s + second.info.solve_time_s,
+                                            rel=0.05)
+    with pytest.raises(MpcInfeasible, match="no collision corridor"):
+        mpc.plan(0.2, chi_from_kinematics([0, 0, 1.2]), path, 0.0,
+                 PointObstacles(np.array([[1.0, 0.0, 1.2]])))
+    assert mpc.last_osqp_s is None
+
+
 def test_malformed_input_is_a_value_error() -> None:
     path = WaypointPath(np.array([[0.0, 0.0, 1.2], [4.0, 0.0, 1.2]]))
     mpc = TacticalMpc(TACTICAL, VEHICLE)
