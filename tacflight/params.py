@@ -263,6 +263,9 @@ class ExplorationParams:
     """Addition: P_max, the partition with the most unexplored voxels, is the nearest of those
     with at least this fraction of the most (1: exact ties only, the paper's rule). In (0, 1].
     Default 1."""
+    max_tie_voxels: int = 0
+    """Addition: ... or with at most this many unexplored voxels fewer than the most (0: exact
+    ties only, the paper's rule). Integer in [0, 2^31 - 1]. Default 0."""
     min_half_edge_m: float = 0.4
     """μ3: a partition is split only while half its smallest edge is >= μ3 [m]. > 0.
     Default 0.4 (two voxels of 0.2 m)."""
@@ -291,6 +294,7 @@ class ExplorationParams:
         check_range("exploration.proximity_weight", self.proximity_weight, 0.0, 1.0)
         check_range("exploration.max_tie_fraction", self.max_tie_fraction, 0.0, 1.0,
                     lo_open=True)
+        _check_int("exploration.max_tie_voxels", self.max_tie_voxels, 0, MAX_INT32)
         check_positive("exploration.min_half_edge_m", self.min_half_edge_m)
         _check_int("exploration.split_min_explored_voxels", self.split_min_explored_voxels, 0,
                    MAX_INT32)

@@ -59,6 +59,8 @@ def test_loads_values_and_converts_ints_to_floats(tmp_path: Path) -> None:
         ("[guidance]\nview_fov_fraction = 1.5\n", "guidance.view_fov_fraction"),
         ("[guidance]\nview_goals = 1\n", "guidance.view_goals"),
         ("[exploration]\nmax_tie_fraction = 0\n", "exploration.max_tie_fraction"),
+        ("[exploration]\nmax_tie_voxels = -1\n", "exploration.max_tie_voxels"),
+        ("[exploration]\nmax_tie_voxels = 2.5\n", "exploration.max_tie_voxels"),
     ],
 )
 def test_bad_field_fails_with_its_name(tmp_path: Path, text: str, field: str) -> None:
@@ -127,6 +129,7 @@ INT_BOUNDS = {
     "camera.width_px": 4096,
     "camera.height_px": 4096,
     "exploration.split_min_explored_voxels": 2**31 - 1,
+    "exploration.max_tie_voxels": 2**31 - 1,
     "exploration.min_progress_voxels": 2**31 - 1,
     "exploration.max_stalled_attempts": 1000,
     "planning.max_expansions": 2**31 - 1,

@@ -26,8 +26,9 @@ Given the leaves {P_i} of :func:`~tacflight.exploration.octree.partition`:
      at three times). Without a direction of motion (zero vector) the nearest one. Ties go to
      the lower index.
    * **max** P_max: the one with the most unexplored voxels; ties go to the nearest. With
-     ``max_tie_fraction`` f < 1 (addition; 1 is the paper's rule), every one with at least f
-     times the most counts as tied.
+     ``max_tie_fraction`` f < 1 or ``max_tie_voxels`` n > 0 (additions; 1 and 0 are the
+     paper's rule), every one with at least f times the most, or at most n fewer than the
+     most, counts as tied.
 
 4. Eq. (1): x = μ2 r̂_{P_prox} + (1 - μ2) r̂_{P_max}. The goal is the barycenter of the
    accessible sufficiently unexplored partition containing x. If x falls in a partition that
@@ -227,14 +228,17 @@ def proximal_index(
 
 
 def max_unexplored_index(part: Partition, mask: np.ndarray, position_m: np.ndarray,
-                         tie_fraction: float = 1.0) -> int:
+                         tie_fraction: float = 1.0, tie_voxels: int = 0) -> int:
     """Index of P_max among ``mask``: most unexplored voxels, ties to the nearest; -1 if empty.
-    Those with at least ``tie_fraction`` of the most count as tied (1: exact ties only)."""
+    Those with at least ``tie_fraction`` of the most, or at most ``tie_voxels`` fewer than
+    the most, count as tied (1 and 0: exact ties only)."""
     idx = np.flatnonzero(mask)
     if idx.size == 0:
         return -1
     unexplored = part.unexplored[idx]
-    best = idx[unexplored >= tie_fraction * unexplored.max()]  # 1.0: the exact ties
+    most = int(unexplored.max())
+    best = idx[(unexplored >= tie_fraction * most)  # 1.0 and 0: the exact ties
+               | (unexplored >= most - tie_voxels)]
     dist = np.linalg.norm(part.barycenters_m[best] - np.asarray(position_m, dtype=float), axis=1)
     return int(best[int(np.argmin(dist))])
 
@@ -276,7 +280,8 @@ def choose_partition(
         return None
     bary = part.barycenters_m
     i_prox = proximal_index(bary, cand, position_m, direction, params.heading_weight)
-    i_max = max_unexplored_index(part, cand, position_m, params.max_tie_fraction)
+    i_max = max_unexplored_index(part, cand, position_m, params.max_tie_fraction,
+                                 params.max_tie_voxels)
     x = blend_point(bary[i_prox], bary[i_max], params.proximity_weight)
     x_ijk = np.floor((x - part.origin_m) / part.voxel_size_m).astype(np.int64)
     x_ijk = np.clip(x_ijk, part.lo.min(axis=0), part.hi.max(axis=0) - 1)

@@ -105,6 +105,19 @@ def test_max_tie_fraction_takes_the_nearest_of_the_nearly_largest(fraction: floa
     assert i_max == index == expected
 
 
+@pytest.mark.parametrize(("voxels", "fraction", "expected"),
+                         [(0, 1.0, 3), (9, 1.0, 3), (10, 1.0, 2), (30, 1.0, 1), (10, 0.2, 1)])
+def test_max_tie_voxels_takes_the_nearest_within_a_count_of_the_largest(
+        voxels: int, fraction: float, expected: int) -> None:
+    # Unexplored 14, 34, 44 as above: box 2 is 10 short of the most, box 1 30 short. Either
+    # rule makes a tie: 10 voxels with a fraction of 0.2 ties box 1 as well.
+    part = row_partition([64, 50, 30, 20])
+    params = ExplorationParams(proximity_weight=0.0, max_tie_fraction=fraction,
+                               max_tie_voxels=voxels)
+    index, _, i_max, _, _ = choose_partition(part, np.ones(4, bool), params, POSITION, AHEAD)
+    assert i_max == index == expected
+
+
 def test_inaccessible_partitions_are_never_goals() -> None:
     part = row_partition(EXPLORED)
     accessible = np.array([True, True, True, False])
