@@ -803,11 +803,20 @@ def test_out_of_range_and_odd_setpoints_are_rejected(client, sitl):
                          (local_target(0x0FFF), "no position"),
                          (local_target(MASK_VELOCITY_YAW, vel=(math.inf, 0, 0)), "finite"),
                          (local_target(0x9FC), "axis")]:
+            # The rejection STATUSTEXT is rate limited (1 s of sim time): send the bad setpoint
+            # until one is reported, rather than guess how long a loaded machine takes for the
+            # sim to run through that second (a fixed 0.4 s wall sleep timed out in CI).
             since = client.mark()
-            for _ in range(3):
+            deadline = time.monotonic() + 10.0
+            while True:
                 client.send(bad)
-            client.wait("STATUSTEXT", lambda m, w=why: w in m.text, since=since, timeout=5)
-            time.sleep(0.4)  # the rejection STATUSTEXT is rate limited
+                try:
+                    client.wait("STATUSTEXT", lambda m, w=why: w in m.text, since=since,
+                                timeout=0.25)
+                    break
+                except TimeoutError:
+                    if time.monotonic() > deadline:
+                        raise
         local = wait_local(client, lambda m: True)
         assert math.hypot(local.x, local.y) < 0.3
 
