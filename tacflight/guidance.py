@@ -77,6 +77,10 @@ RECOVERY_SPEED_M_S = 0.1
 """The last solve before a path is given up gets ``trajectory.osqp_recovery_max_iter``
 iterations if the vehicle moves slower than this [m/s] (it holds: there is time)."""
 
+REENTRY_M = 0.6
+"""How far [m] from the vehicle's voxel the planner's start may be taken when that voxel joins
+no traversable voxel (:meth:`Guidance._plan_start`)."""
+
 LOOK_START_SPEED_M_S = 0.2
 """A turn on the spot to face a viewpoint's target starts only below this speed [m/s]: the
 turn holds the position where it starts, and a position step under a vehicle still at speed
@@ -133,6 +137,9 @@ class GuidanceCounters:
     """``PlanTimeout`` from LPA* (-> keep the last path)."""
     start_occupied: int = 0
     """``StartOccupied`` from LPA* (-> keep the last path)."""
+    reentries: int = 0
+    """Plans and goal selections started from the nearest traversable voxel, the vehicle's
+    own joining none (out of the flight band by more than a voxel)."""
     mpc_solves: int = 0
     """MPC solutions."""
     mpc_infeasible: int = 0
@@ -581,7 +588,7 @@ class Guidance:
             if need_goal:
                 direction = _direction_of(state)
                 with self.times.stage("goal_selection"):
-                    choice = self.goals.select(self.map, pos, direction,
+                    choice = self.goals.select(self.map, self._plan_start(pos), direction,
                                                self.planner.graph.traversable_grid())
                 if choice is None:
                     self.events["covered"] = t
@@ -650,9 +657,10 @@ class Guidance:
         "unreachable", or "kept" (timeout / start occupied: the last path stays)."""
         if goal is None:
             return "unreachable"
+        start = self._plan_start(pos)
         try:
             with self.times.stage("path"):
-                plan = self.planner.plan(pos, goal)
+                plan = self.planner.plan(start, goal)
         except GoalUnreachable:
             self.counters.goal_unreachable += 1
             return "unreachable"
@@ -663,18 +671,54 @@ class Guidance:
             self.counters.start_occupied += 1
             return "kept"
         wps = np.asarray(plan.waypoints_enu_m, dtype=float)
-        if len(wps) < 2:
+        reentry = not np.array_equal(start, pos)
+        if len(wps) < 2 and not reentry:
             return "here" if self._resume is Phase.RETURN else "unreachable"
-        self._set_path(wps, plan.vertices, t, state)
+        self._set_path(wps, plan.vertices, t, state, reentry)
         return "ok"
 
+    def _plan_start(self, pos: np.ndarray) -> np.ndarray:
+        """Where the planner and the goal selector start from: ``pos`` itself, unless its voxel
+        is blocked and no 26-neighbour of it is traversable (LPA* plans out of a blocked start
+        voxel only into a traversable neighbour). Then the centre of the nearest traversable
+        voxel within :data:`REENTRY_M`, and the path flies there first.
+
+        Measured on generated world 12 (reckless, 50-voxel ties): the MPC, started from the
+        measured state after a hold (braking a descent, 1.7 m/s² upward), climbed 0.35 m
+        above the flight band's top voxel. From there LPA* found every goal unreachable and
+        the goal selector's reachable set was the vehicle's voxel alone, so no partition was
+        accessible: Algorithm 1 declared the map covered at 0.962 of the observable voxels,
+        and home, "unreachable", the vehicle landed where it was."""
+        graph = self.planner.graph
+        grid = self.map.grid
+        ijk = grid.index_of(pos.reshape(1, 3))[0]
+        if not bool(grid.in_bounds(ijk.reshape(1, 3))[0]):
+            return pos
+        r = max(1, math.ceil(REENTRY_M / grid.voxel_size_m))
+        lo = np.maximum(ijk - r, 0)
+        hi = np.minimum(ijk + r + 1, np.asarray(grid.shape))
+        trav = graph.traversable_grid()[lo[0]:hi[0], lo[1]:hi[1], lo[2]:hi[2]]
+        cells = np.argwhere(trav) + lo
+        if cells.size == 0 or int(np.abs(cells - ijk).max(axis=1).min()) <= 1:
+            return pos
+        centres = grid.center_of(cells)
+        dist = np.linalg.norm(centres - pos, axis=1)
+        best = int(np.argmin(dist))
+        if dist[best] > REENTRY_M:
+            return pos
+        self.counters.reentries += 1
+        return centres[best]
+
     def _set_path(self, waypoints: np.ndarray, vertices: np.ndarray, t: float,
-                  state: VehicleState) -> None:
+                  state: VehicleState, reentry: bool = False) -> None:
+        """Hand ``waypoints`` (the planner's, from its start voxel) to the MPC, from where the
+        vehicle is (or is predicted to be). ``reentry``: the plan started from the nearest
+        traversable voxel (:meth:`_plan_start`), which the path keeps as its first waypoint."""
         start = np.asarray(state.position_enu_m, dtype=float)
         vel = np.asarray(state.vel_enu_m_s, dtype=float)
         if self._pred is not None:
             start, vel = self._pred[0:3].copy(), self._pred[3:6].copy()
-        pts = [start, *waypoints[1:]]
+        pts = [start, *(waypoints if reentry else waypoints[1:])]
         progress0 = 0.0
         tp = self.config.trajectory
         speed = float(np.linalg.norm(vel))

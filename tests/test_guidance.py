@@ -384,6 +384,58 @@ def test_unseen_space_above_the_band_keeps_the_vehicle_a_clearance_below_it() ->
     assert len(g._obstacles.obstacle_points_in_box(*box)) == 0
 
 
+class _RecordingGoals(_FixedGoals):
+    """:class:`_FixedGoals` that records the positions it is asked from and takes every goal
+    as detected (so each replanning tick selects anew)."""
+
+    def __init__(self, goals: list[np.ndarray]) -> None:
+        super().__init__(goals)
+        self.positions: list[np.ndarray] = []
+
+    def select(self, voxel_map, position_m, direction, traversable):
+        self.positions.append(np.asarray(position_m, dtype=float).copy())
+        return super().select(voxel_map, position_m, direction, traversable)
+
+    def goal_detected(self, voxel_map) -> bool:
+        return True
+
+
+@pytest.mark.parametrize("above_top_voxels", [1, 2])
+def test_a_vehicle_above_the_band_plans_and_selects_from_the_band(above_top_voxels: int) -> None:
+    # The tracker may leave the vehicle above the band's top voxel (generated world 12: the MPC
+    # started from a measured upward acceleration climbed 0.35 m). One voxel above, LPA* plans
+    # out of the blocked voxel into a traversable neighbour; two above, that voxel joins no
+    # traversable voxel, and the plan and the goal selection start from the nearest one (from
+    # the vehicle's voxel, nothing would be reachable and the selector would call the map
+    # covered).
+    goals = [np.array([4.0, 2.0, 1.2]), np.array([4.0, 3.0, 1.2]), np.array([3.0, 3.0, 1.2])]
+    rec = _RecordingGoals(goals)
+    g = _guidance(goal_source=rec)
+    t = _fly_to_explore(g)
+    g.map.set_state(np.argwhere(np.ones(g.map.shape, dtype=bool)), 1)  # all seen free
+    grid = g.map.grid
+    zc = grid.centers()[2]
+    top = int(np.nonzero(zc <= HOME[2] + g.params.flight_ceiling_above_home_m)[0][-1])
+    ij = grid.index_of(np.array([[2.5, 1.5, 1.0]]))[0][:2]
+    pos = grid.center_of(np.array([[*ij, top + above_top_voxels]]))[0] + np.array([0, 0, 0.05])
+    band_top = grid.center_of(np.array([[*ij, top]]))[0]
+    calls = rec.calls
+    g.step(t + 1.0, _state(t + 1.0, pos))
+    g.step(t + 2.0, _state(t + 2.0, pos))
+    assert rec.calls > calls
+    asked = rec.positions[-1]
+    path = g.path.points_enu_m
+    np.testing.assert_allclose(path[0], pos, atol=0.01)  # the MPC's prediction of it
+    if above_top_voxels == 1:
+        np.testing.assert_allclose(asked, pos, atol=1e-9)
+        assert g.counters.reentries == 0
+    else:
+        np.testing.assert_allclose(asked, band_top, atol=1e-9)
+        np.testing.assert_allclose(path[1], band_top, atol=1e-9)
+        assert g.counters.reentries >= 1
+        assert g.counters.goal_unreachable == 0
+
+
 def test_unseen_space_above_the_band_can_be_turned_off() -> None:
     import dataclasses
 
