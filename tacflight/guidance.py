@@ -697,7 +697,7 @@ class Guidance:
         r = max(1, math.ceil(REENTRY_M / grid.voxel_size_m))
         lo = np.maximum(ijk - r, 0)
         hi = np.minimum(ijk + r + 1, np.asarray(grid.shape))
-        trav = graph.traversable_grid()[lo[0]:hi[0], lo[1]:hi[1], lo[2]:hi[2]]
+        trav = graph.traversable_grid(lo, hi)
         cells = np.argwhere(trav) + lo
         if cells.size == 0 or int(np.abs(cells - ijk).max(axis=1).min()) <= 1:
             return pos

@@ -115,10 +115,16 @@ class VoxelGraph:
     # Weights
     # ----------------------------------------------------------------------------------------
 
-    def traversable_grid(self) -> np.ndarray:
+    def traversable_grid(self, lo: np.ndarray | None = None,
+                         hi: np.ndarray | None = None) -> np.ndarray:
         """Bool (nx, ny, nz): the voxels the planner may enter (weight < inf), as of the last
-        :meth:`update`; what ``GoalSelector.select`` takes as ``traversable``."""
-        return np.asarray(self._weight_3d[1:-1, 1:-1, 1:-1] < INF)
+        :meth:`update`; what ``GoalSelector.select`` takes as ``traversable``. With ``lo`` and
+        ``hi`` (3,) voxel indices, only the box [lo, hi) of it (in the grid)."""
+        if lo is None or hi is None:
+            return np.asarray(self._weight_3d[1:-1, 1:-1, 1:-1] < INF)
+        a = np.asarray(lo, dtype=np.int64) + 1
+        b = np.asarray(hi, dtype=np.int64) + 1
+        return np.asarray(self._weight_3d[a[0]:b[0], a[1]:b[1], a[2]:b[2]] < INF)
 
     def in_obstacle(self, vertex: int) -> bool:
         """Whether a vertex's voxel is in O (as of the last :meth:`update`)."""

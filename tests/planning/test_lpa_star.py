@@ -391,9 +391,10 @@ def test_traversable_grid_is_the_cost_modules_mask() -> None:
     p = PlanningParams(vehicle_radius_m=0.2)
     graph = VoxelGraph(vm.grid, p)
     graph.update(vm.distance_grid())
-    np.testing.assert_array_equal(
-        graph.traversable_grid(), traversable(vm.distance_grid(), p, vm.voxel_size_m)
-    )
+    full = traversable(vm.distance_grid(), p, vm.voxel_size_m)
+    np.testing.assert_array_equal(graph.traversable_grid(), full)
+    lo, hi = np.array([0, 3, 2]), np.array([5, 10, 4])
+    np.testing.assert_array_equal(graph.traversable_grid(lo, hi), full[0:5, 3:10, 2:4])
 
 
 def test_planning_bench_runs_on_the_test_room() -> None:
