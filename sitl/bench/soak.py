@@ -11,8 +11,9 @@ returns the figures. A mission passes when it ends ``covered`` with coverage of 
 ``tacflight sim --world FILE --preset PRESET`` replays.
 
 Figures: ``missions``, ``passed``, ``failed``, ``min_coverage``, ``mean_coverage``,
-``collisions`` (total), ``sim_time_s`` and ``wall_s`` (totals), ``runs`` (one row per mission)
-and ``failures`` (world seed, preset, reason, file).
+``collisions`` (total), ``sim_time_s`` and ``wall_s`` (totals), ``runs`` (one row per mission,
+with the guidance's ``counters`` of the mission JSON: MPC failures, re-entries, goals, …, for
+telling which missions a change touched) and ``failures`` (world seed, preset, reason, file).
 
 Bad input (``--bad-inputs N``, default 2000 of each kind, 0 skips): seeded mutations (flipped
 bytes, truncations, extensions, random bytes) of valid depth frames (the daemon's decoder), of
@@ -240,6 +241,7 @@ def run_soak(n_worlds: int, presets: Sequence[str] = DEFAULT_PRESETS, seed: int 
                 "mission_time_s": f["mission_time_s"], "sim_time_s": f["sim_time_s"],
                 "landed": f["landed"], "wall_s": f["wall_s"],
                 "passed": reason is None, "reason": reason,
+                "counters": f["counters"],
             }
             if reason is not None:
                 if save_dir is not None and saved is None:

@@ -213,6 +213,7 @@ def test_soak_records_a_cut_short_mission_as_a_replayable_failure(tmp_path: Path
     row = result["runs"][0]
     assert row["world_seed"] == 7 and row["terminated"] == "timeout" and not row["passed"]
     assert row["collisions"] == 0 and 0 <= row["coverage"] < 0.97
+    assert row["counters"]["frames"] > 0 and "reentries" in row["counters"]
     failure = result["failures"][0]
     assert failure["reason"].startswith("terminated timeout")
     assert load_world(failure["file"]).boxes == generate_world(7, size="small").boxes
