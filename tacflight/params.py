@@ -265,7 +265,10 @@ class ExplorationParams:
     Default 1."""
     max_tie_voxels: int = 0
     """Addition: ... or with at most this many unexplored voxels fewer than the most (0: exact
-    ties only, the paper's rule). Integer in [0, 2^31 - 1]. Default 0."""
+    ties only, the paper's rule). Unlike a fraction, a count leaves the order alone while the
+    partitions hold thousands, and ties the tail's leftovers of a few dozen voxels, which the
+    exact rule visits across the map by a voxel's difference (the systematic preset sets 50;
+    figures in config/goals/systematic.toml). Integer in [0, 2^31 - 1]. Default 0."""
     min_half_edge_m: float = 0.4
     """μ3: a partition is split only while half its smallest edge is >= μ3 [m]. > 0.
     Default 0.4 (two voxels of 0.2 m)."""

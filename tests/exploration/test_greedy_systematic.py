@@ -72,8 +72,9 @@ def test_greedy_has_less_back_and_forth_than_systematic() -> None:
         f"{g_dist:.0f} m; systematic: retrace {s_retrace:.2f}, reversals {s_rev} "
         f"({100 * s_rev / s_dist:.1f}/100 m), {s_dist:.0f} m"
     )
-    # Measured: retrace 0.43 against 0.81, 15 against 46 reversals (3.7 and 4.1 per 100 m),
-    # 405 m against 1134 m to coverage.
+    # Measured: retrace 0.43 against 0.66, 15 against 25 reversals (3.7 and 4.1 per 100 m),
+    # 405 m against 607 m to coverage (systematic with the exact ties of the paper's rule,
+    # exploration.max_tie_voxels = 0: 0.81, 46, 1134 m).
     assert g_retrace < 0.7 * s_retrace
     assert g_rev < s_rev
     assert g_dist < s_dist
