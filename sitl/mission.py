@@ -37,9 +37,21 @@ from tacflight.guidance import Guidance, Phase
 from tacflight.params import Config
 from tacflight.timing import StageTimes
 
+COVERAGE_MARKS = (0.5, 0.9, 0.95, 0.97)
+"""Coverage fractions whose times the JSON's ``coverage_times_s`` gives (from take-off, as
+``mission_time_s``; sampled once a sim second): how long a mission's tail is."""
+
 PLANNERS = ("tactical", "frontier")
 """Goal sources: ``tactical`` (Algorithm 1 of the preset) and ``frontier`` (the
 nearest-frontier baseline, Yamauchi 1997)."""
+
+
+def _mark_coverage(reached: dict[str, float], coverage: float, t_s: float) -> None:
+    """Record ``t_s`` for the marks of :data:`COVERAGE_MARKS` that ``coverage`` first reaches."""
+    for mark in COVERAGE_MARKS[len(reached):]:
+        if coverage < mark:
+            break
+        reached[f"{mark:.2f}"] = t_s
 
 
 @dataclass
@@ -105,6 +117,7 @@ def run_mission(
     last_explored = -1
     last_progress_t = 0.0
     explored_at_cov: int | None = None
+    reached: dict[str, float] = {}  # coverage mark -> sim time it was first reached [s]
     setpoint = None
     sim_times = StageTimes()
     clock = time.perf_counter
@@ -131,7 +144,11 @@ def run_mission(
             phases.append(guidance.phase.value)
         if "covered" in guidance.events and explored_at_cov is None:
             explored_at_cov = int(np.count_nonzero(observable & guidance.map.explored))
+            _mark_coverage(reached, explored_at_cov / max(1, n_observable), t)
         if k % prog_every == 0:
+            if explored_at_cov is None and len(reached) < len(COVERAGE_MARKS):
+                _mark_coverage(reached, int(np.count_nonzero(
+                    observable & guidance.map.explored)) / max(1, n_observable), t)
             if guidance.phase in (Phase.EXPLORE, Phase.HOLD) and explored_at_cov is None:
                 explored = int(np.count_nonzero(guidance.map.state))
                 if explored > last_explored:
@@ -179,6 +196,9 @@ def run_mission(
     # Coverage of the map the mission hands over (at touchdown), and at the end of exploration
     # (the paper's mission time); the rates are of the latter.
     figures["coverage_at_mission_end"] = explored_at_cov / max(1, n_observable)
+    t_takeoff = ev.get("takeoff", 0.0)
+    figures["coverage_times_s"] = {mark: round(max(0.0, t_mark - t_takeoff), 2)
+                                   for mark, t_mark in reached.items()}
     mt = figures["mission_time_s"]
     figures["exploration_rate_voxels_per_s"] = explored_at_cov / mt if mt else 0.0
     figures["exploration_rate_m3_per_s"] = explored_at_cov * voxel**3 / mt if mt else 0.0

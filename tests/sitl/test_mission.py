@@ -23,6 +23,12 @@ def test_test_room_mission_covers_without_collision_and_lands() -> None:
     assert f["coverage"] >= 0.97
     assert 0 < f["mission_time_s"] < f["total_time_s"]
     assert f["min_clearance_m"] > 0.25
+    # The coverage marks, in order, each reached no later than the next and than coverage.
+    marks = f["coverage_times_s"]
+    assert list(marks) == ["0.50", "0.90", "0.95", "0.97"][:len(marks)]
+    assert f["coverage_at_mission_end"] < 0.97 or "0.97" in marks
+    times = list(marks.values())
+    assert times == sorted(times) and times[0] > 0 and times[-1] <= f["mission_time_s"] + 1e-6
     # Every stage is timed once a call: the counts agree with the counters, and the stages
     # of the loop fit in the mission's wall time.
     timing, counters = f["timing"], f["counters"]
