@@ -51,6 +51,7 @@ import numpy as np
 from scipy import ndimage
 
 from tacflight.exploration import GoalSelector, ViewCone
+from tacflight.exploration.goal_selection import first_in_sight
 from tacflight.mapping import FREE, OCCUPIED, UNEXPLORED, VoxelMap
 from tacflight.mapping.cover import CoverField, CoverView
 from tacflight.messages import DepthFrame, Pose, Setpoint, VehicleState, quat_from_euler
@@ -681,7 +682,8 @@ class Guidance:
         """Where the planner and the goal selector start from: ``pos`` itself, unless its voxel
         is blocked and no 26-neighbour of it is traversable (LPA* plans out of a blocked start
         voxel only into a traversable neighbour). Then the centre of the nearest traversable
-        voxel within :data:`REENTRY_M`, and the path flies there first.
+        voxel within :data:`REENTRY_M` that the vehicle's voxel has a line of sight to (no
+        occupied voxel between), and the path flies there first, straight.
 
         Measured on generated world 12 (reckless, 50-voxel ties): the MPC, started from the
         measured state after a hold (braking a descent, 1.7 m/s² upward), climbed 0.35 m
@@ -703,11 +705,14 @@ class Guidance:
             return pos
         centres = grid.center_of(cells)
         dist = np.linalg.norm(centres - pos, axis=1)
-        best = int(np.argmin(dist))
-        if dist[best] > REENTRY_M:
+        near = np.flatnonzero(dist <= REENTRY_M)
+        near = near[np.argsort(dist[near], kind="stable")]
+        occupied = self.map.state[lo[0]:hi[0], lo[1]:hi[1], lo[2]:hi[2]] == OCCUPIED
+        first = first_in_sight(occupied, cells[near] - lo, ijk - lo)
+        if first < 0:
             return pos
         self.counters.reentries += 1
-        return centres[best]
+        return centres[near[first]]
 
     def _set_path(self, waypoints: np.ndarray, vertices: np.ndarray, t: float,
                   state: VehicleState, reentry: bool = False) -> None:

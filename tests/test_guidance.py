@@ -436,6 +436,29 @@ def test_a_vehicle_above_the_band_plans_and_selects_from_the_band(above_top_voxe
         assert g.counters.goal_unreachable == 0
 
 
+def test_the_start_from_the_band_is_one_the_vehicle_has_a_line_of_sight_to(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    # Of the traversable voxels within reach, the nearest one the vehicle's voxel sees: the
+    # path flies there straight, so not through an occupied voxel.
+    g = _guidance()
+    grid = g.map.grid
+    ijk = grid.index_of(np.array([[2.5, 1.5, 2.0]]))[0]
+    below, aside = ijk + np.array([0, 0, -2]), ijk + np.array([2, 0, -2])
+    mask = np.zeros(grid.shape, dtype=bool)
+    mask[tuple(below)] = mask[tuple(aside)] = True
+    graph = g.planner.graph
+    monkeypatch.setattr(graph, "traversable_grid", lambda lo=None, hi=None: (
+        mask if lo is None else mask[lo[0]:hi[0], lo[1]:hi[1], lo[2]:hi[2]]))
+    pos = grid.center_of(ijk.reshape(1, 3))[0]
+    assert np.linalg.norm(grid.center_of(aside.reshape(1, 3))[0] - pos) <= 0.6
+    np.testing.assert_allclose(g._plan_start(pos), grid.center_of(below.reshape(1, 3))[0])
+    g.map.set_state((ijk + np.array([0, 0, -1])).reshape(1, 3), OCCUPIED)
+    np.testing.assert_allclose(g._plan_start(pos), grid.center_of(aside.reshape(1, 3))[0])
+    assert g.counters.reentries == 2
+    mask[tuple(aside)] = False  # nothing in sight: from the vehicle's voxel, as before
+    np.testing.assert_allclose(g._plan_start(pos), pos)
+
+
 def test_unseen_space_above_the_band_can_be_turned_off() -> None:
     import dataclasses
 
