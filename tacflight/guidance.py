@@ -683,7 +683,9 @@ class Guidance:
         is blocked and no 26-neighbour of it is traversable (LPA* plans out of a blocked start
         voxel only into a traversable neighbour). Then the centre of the nearest traversable
         voxel within :data:`REENTRY_M` that the vehicle's voxel has a line of sight to (no
-        occupied voxel between), and the path flies there first, straight.
+        occupied voxel between: the path flies there first, straight), or, if none is in
+        sight, the nearest one (the goal selector's reachable set must not collapse to the
+        vehicle's voxel; a corridor the MPC cannot build makes it hold).
 
         Measured on generated world 12 (reckless, 50-voxel ties): the MPC, started from the
         measured state after a hold (braking a descent, 1.7 m/s² upward), climbed 0.35 m
@@ -706,13 +708,13 @@ class Guidance:
         centres = grid.center_of(cells)
         dist = np.linalg.norm(centres - pos, axis=1)
         near = np.flatnonzero(dist <= REENTRY_M)
+        if near.size == 0:
+            return pos
         near = near[np.argsort(dist[near], kind="stable")]
         occupied = self.map.state[lo[0]:hi[0], lo[1]:hi[1], lo[2]:hi[2]] == OCCUPIED
         first = first_in_sight(occupied, cells[near] - lo, ijk - lo)
-        if first < 0:
-            return pos
         self.counters.reentries += 1
-        return centres[near[first]]
+        return centres[near[max(first, 0)]]
 
     def _set_path(self, waypoints: np.ndarray, vertices: np.ndarray, t: float,
                   state: VehicleState, reentry: bool = False) -> None:

@@ -455,7 +455,9 @@ def test_the_start_from_the_band_is_one_the_vehicle_has_a_line_of_sight_to(
     g.map.set_state((ijk + np.array([0, 0, -1])).reshape(1, 3), OCCUPIED)
     np.testing.assert_allclose(g._plan_start(pos), grid.center_of(aside.reshape(1, 3))[0])
     assert g.counters.reentries == 2
-    mask[tuple(aside)] = False  # nothing in sight: from the vehicle's voxel, as before
+    mask[tuple(aside)] = False  # nothing in sight: the nearest, so that something is reachable
+    np.testing.assert_allclose(g._plan_start(pos), grid.center_of(below.reshape(1, 3))[0])
+    mask[tuple(below)] = False  # nothing within reach: from the vehicle's voxel
     np.testing.assert_allclose(g._plan_start(pos), pos)
 
 

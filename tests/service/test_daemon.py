@@ -286,6 +286,8 @@ def test_demo_flies_the_test_room_to_landing_and_the_ground_sees_it(tmp_path):
                                  "daemon_health")}
     daemon_log = (result.workdir / "daemon.log").read_text(errors="replace")
     why["daemon_log_tail"] = daemon_log.splitlines()[-40:]
+    if f["terminated"] != "covered":  # in full, where pytest shortens the assertion's
+        print(json.dumps(why, indent=1, default=str))
     assert f["terminated"] == "covered", why
     # The daemon, with MAVLink state, TIMESYNC and latest-wins depth frames, maps the room
     # about as well as the in-process lockstep loop (whose own bar, 0.97, is in test_mission):
