@@ -141,6 +141,9 @@ class GuidanceCounters:
     reentries: int = 0
     """Plans and goal selections started from the nearest traversable voxel, the vehicle's
     own joining none (out of the flight band by more than a voxel)."""
+    landed_away: int = 0
+    """Returns home that found home unreachable and landed where the vehicle was (the
+    fail-safe of :meth:`Guidance.return_home`'s path; 0 on a mission that ends at home)."""
     mpc_solves: int = 0
     """MPC solutions."""
     mpc_infeasible: int = 0
@@ -649,6 +652,8 @@ class Guidance:
         outcome = self._plan_to(self.home_enu_m, t, state, pos)
         if outcome == "unreachable" or (outcome == "here" and speed < 0.3):
             # Home cannot be reached (or we are in its voxel): land where we are.
+            if outcome == "unreachable":
+                self.counters.landed_away += 1
             self.phase = Phase.LAND
             self._clear_path()
 

@@ -337,6 +337,23 @@ def test_return_home_command_returns_then_lands() -> None:
     assert "covered" not in g.events
 
 
+def test_home_unreachable_lands_where_the_vehicle_is_and_counts_it(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    g = _guidance(goal_source=_FixedGoals([np.array([4.0, 2.6, 1.2])]))
+    t = _fly_to_explore(g)
+    assert g.counters.landed_away == 0
+
+    def plan(start, goal, **kw):
+        raise GoalUnreachable("test: home walled off")
+
+    monkeypatch.setattr(g.planner, "plan", plan)
+    g.return_home()
+    away = np.array([4.0, 2.6, 1.2])
+    g.step(t + 1.0, _state(t + 1.0, away))
+    assert g.phase is Phase.LAND and g.counters.landed_away == 1
+    assert g.path is None
+
+
 def test_resume_from_hold_replans_from_the_measured_state() -> None:
     g = _guidance(goal_source=_FixedGoals([np.array([4.0, 2.0, 1.2]), np.array([3., 3., 1.2])]))
     t = _fly_to_explore(g)
