@@ -57,11 +57,16 @@ mapping ends the attempt, is the target (:class:`~tacflight.guidance.Guidance` t
 vehicle to face it if it arrives with the target still unmapped). Viewable partitions are
 considered only once every accessible partition is covered (Algorithm 1 as the paper has it
 comes first; what can only be seen is the tail of the mission), then count in the coverage
-criterion; one attempt on a viewpoint that shows nothing new retires the partition (a second
-try from the same viewpoint would show the same). A partition with no viewpoint stays
-inaccessible. Without viewpoints, measured on generated worlds with ceilings of 3.7-4 m
-(flight band up to 2.2 m): missions ended "covered" at 0.92-0.95 of the observable voxels, the
-rest along the ceiling, in partitions no reachable voxel touched.
+criterion. They are taken nearest first, whatever μ2: the one whose viewpoint is P_prox's
+(nearest along the direction of motion, on the viewpoints). Eq. (1) with the systematic
+μ2 = 0 flew to the one with most unexplored voxels instead, across the hall and back for
+each: measured on the hall (reckless), the last 200 s of the mission went on 13 viewpoint
+goals 17-31 m away, for 0.009 of the observable voxels. One attempt on a viewpoint that
+shows nothing new retires the partition (a second try from the same viewpoint would show the
+same). A partition with no viewpoint stays inaccessible. Without viewpoints, measured on
+generated worlds with ceilings of 3.7-4 m (flight band up to 2.2 m): missions ended "covered"
+at 0.92-0.95 of the observable voxels, the rest along the ceiling, in partitions no reachable
+voxel touched.
 
 A viewpoint is taken only if the camera would see enough from it: its rays are cast from the
 viewpoint, facing the target, through the map (unexplored voxels count as transparent, a ray
@@ -606,7 +611,9 @@ class GoalSelector:
             for i in views:
                 accessible[i] = True
         chosen = None
-        if not is_covered(part, accessible, self.params):
+        if views:
+            chosen = self._nearest_view(part, views, position_m, direction)
+        elif not is_covered(part, accessible, self.params):
             chosen = choose_partition(part, accessible, self.params, position_m, direction)
         if chosen is None:
             self.current = None
@@ -642,6 +649,22 @@ class GoalSelector:
                                  None if choice.viewpoint else reachable)
         self.current = choice
         return choice
+
+    def _nearest_view(self, part: Partition,
+                      views: dict[int, tuple[np.ndarray, np.ndarray, int]],
+                      position_m: np.ndarray, direction: np.ndarray
+                      ) -> tuple[int, int, int, np.ndarray, bool]:
+        """The viewable partition whose viewpoint is the proximal one (P_prox's rule on the
+        viewpoints, whatever μ2), as :func:`choose_partition`'s tuple (P_max: the viewable
+        one with most unexplored voxels; x: that viewpoint)."""
+        index = np.fromiter(views, dtype=np.int64, count=len(views))
+        points = self.grid.center_of(np.stack([views[int(i)][1] for i in index]))
+        k = proximal_index(points, np.ones(index.size, dtype=bool), position_m, direction,
+                           self.params.heading_weight)
+        in_views = np.zeros(part.total.shape, dtype=bool)
+        in_views[index] = True
+        i_max = max_unexplored_index(part, in_views, position_m)
+        return int(index[k]), int(index[k]), i_max, points[k].copy(), True
 
     def _viewable(self, part: Partition, reached: np.ndarray, voxel_map: VoxelMap,
                   stands: _Stands, position_m: np.ndarray

@@ -510,6 +510,30 @@ def test_bad_view_cone_names_the_field(kwargs: dict, name: str) -> None:
         ViewCone(**(base | kwargs))
 
 
+def test_viewable_partitions_are_taken_nearest_first_whatever_mu2() -> None:
+    # Half the ceiling over the near half of the hall is mapped: the partitions with most
+    # unexplored voxels are over the far half. The systematic μ2 = 0 aims eq. (1) at those;
+    # a viewpoint goal is the nearest one still.
+    vm, trav = tall_hall()
+    ijk = np.argwhere(np.ones(vm.shape, dtype=bool))
+    near_top = ijk[(ijk[:, 0] < 16) & (ijk[:, 2] >= 8) & (ijk.sum(axis=1) % 2 == 0)]
+    vm.set_state(near_top, FREE)
+    params = ExplorationParams(split_min_explored_voxels=1, min_half_edge_m=1.0,
+                               proximity_weight=0.0)
+    selector = GoalSelector(params, vm.grid, TALL_CONE)
+    position = np.array([1.0, 2.0, 1.0])
+    choice = selector.select(vm, position, np.zeros(3), trav)
+    assert choice is not None and choice.viewpoint
+    part = choice.partition
+    assert part.lo[choice.max_index][0] >= 16  # P_max: over the far half
+    assert choice.box_hi[0] <= 16 and choice.goal_enu_m[0] < 4.0
+    # From the far end, the nearest viewpoint is in the far half.
+    far = GoalSelector(params, vm.grid, TALL_CONE).select(vm, np.array([7.0, 2.0, 1.0]),
+                                                         np.zeros(3), trav)
+    assert far is not None and far.viewpoint
+    assert far.goal_enu_m[0] > 4.0
+
+
 def test_reachable_partitions_come_before_viewable_ones() -> None:
     vm, trav = tall_hall()
     ijk = np.argwhere(np.ones(vm.shape, dtype=bool))
