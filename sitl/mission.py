@@ -117,6 +117,7 @@ def run_mission(
     last_explored = -1
     last_progress_t = 0.0
     explored_at_cov: int | None = None
+    coverage_at_views: float | None = None  # when the first viewpoint goal was chosen
     reached: dict[str, float] = {}  # coverage mark -> sim time it was first reached [s]
     setpoint = None
     sim_times = StageTimes()
@@ -142,6 +143,9 @@ def run_mission(
             times.append(t)
             positions.append(state.position_enu_m.copy())
             phases.append(guidance.phase.value)
+        if "views" in guidance.events and coverage_at_views is None:
+            coverage_at_views = int(np.count_nonzero(observable & guidance.map.explored)) / max(
+                1, n_observable)
         if "covered" in guidance.events and explored_at_cov is None:
             explored_at_cov = int(np.count_nonzero(observable & guidance.map.explored))
             _mark_coverage(reached, explored_at_cov / max(1, n_observable), t)
@@ -199,6 +203,10 @@ def run_mission(
     t_takeoff = ev.get("takeoff", 0.0)
     figures["coverage_times_s"] = {mark: round(max(0.0, t_mark - t_takeoff), 2)
                                    for mark, t_mark in reached.items()}
+    t_views = ev.get("views")
+    figures["views_from_s"] = None if t_views is None else round(max(0.0, t_views - t_takeoff),
+                                                                  2)
+    figures["coverage_at_views"] = coverage_at_views
     mt = figures["mission_time_s"]
     figures["exploration_rate_voxels_per_s"] = explored_at_cov / mt if mt else 0.0
     figures["exploration_rate_m3_per_s"] = explored_at_cov * voxel**3 / mt if mt else 0.0

@@ -603,6 +603,8 @@ class Guidance:
                 self.goal_enu_m = np.asarray(choice.goal_enu_m, dtype=float).copy()
                 self._goal_voxel = np.asarray(choice.goal_voxel).copy()
                 self._goal_view = bool(getattr(choice, "viewpoint", False))
+                if self._goal_view:
+                    self.events.setdefault("views", t)  # the first viewpoint goal
                 self._faced = False
                 self._goal_t0 = t
                 self._clear_path()

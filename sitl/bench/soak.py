@@ -241,7 +241,9 @@ def run_soak(n_worlds: int, presets: Sequence[str] = DEFAULT_PRESETS, seed: int 
                 "mission_time_s": f["mission_time_s"], "sim_time_s": f["sim_time_s"],
                 "landed": f["landed"], "wall_s": f["wall_s"],
                 "passed": reason is None, "reason": reason,
-                "counters": f["counters"],
+                "coverage_times_s": f["coverage_times_s"],
+                "views_from_s": f["views_from_s"], "coverage_at_views": f["coverage_at_views"],
+                "counters": f["counters"], "goal_selection": f["goal_selection"],
             }
             if reason is not None:
                 if save_dir is not None and saved is None:

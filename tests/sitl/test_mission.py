@@ -85,11 +85,15 @@ def test_a_ceiling_above_the_flight_band_is_covered_from_viewpoints() -> None:
     assert f["coverage"] >= 0.97
     assert with_views.guidance.goals.viewpoint_goals > 0
     assert f["goal_selection"]["viewpoint_goals"] == with_views.guidance.goals.viewpoint_goals
+    # When the mission turned to viewpoints, and how much it had covered by then.
+    assert 0.0 < f["views_from_s"] < f["mission_time_s"]
+    assert f["coverage_at_views"] < f["coverage"]
     # Algorithm 1 alone leaves the partitions along the ceiling out: it stops short of 0.97.
     no_views = dataclasses.replace(cfg, guidance=dataclasses.replace(cfg.guidance,
                                                                      view_goals=False))
     g = run_mission(tall_room(), no_views, max_sim_time_s=600.0).figures
     assert g["terminated"] == "covered" and g["coverage"] < 0.97
+    assert g["views_from_s"] is None and g["coverage_at_views"] is None
 
 
 @pytest.mark.slow

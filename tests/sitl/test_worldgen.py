@@ -214,6 +214,9 @@ def test_soak_records_a_cut_short_mission_as_a_replayable_failure(tmp_path: Path
     assert row["world_seed"] == 7 and row["terminated"] == "timeout" and not row["passed"]
     assert row["collisions"] == 0 and 0 <= row["coverage"] < 0.97
     assert row["counters"]["frames"] > 0 and "reentries" in row["counters"]
+    assert "landed_away" in row["counters"] and row["goal_selection"]["goals_selected"] >= 0
+    assert row["views_from_s"] is None or row["views_from_s"] <= row["sim_time_s"]
+    assert set(row["coverage_times_s"]) <= {"0.50", "0.90", "0.95", "0.97"}
     failure = result["failures"][0]
     assert failure["reason"].startswith("terminated timeout")
     assert load_world(failure["file"]).boxes == generate_world(7, size="small").boxes
