@@ -42,8 +42,10 @@ def main(argv: list[str] | None = None) -> int:
     """Run the ``tacflight`` command line; returns the exit status."""
     # One BLAS thread unless told otherwise, before any sub-command imports numpy: the hot
     # paths are many small products and idle OpenBLAS threads spin (measured: twice the CPU
-    # for the same mission on a 2-core machine, identical results). Child processes (the
-    # demo's SITL and daemon) inherit it.
+    # for the same mission on a 2-core machine). The thread count also changes the last bits
+    # of some products, and with them a chaotic mission (office, tactical: 361 s with one
+    # thread, 346 s with two, on one machine): compare figures at one setting. Child
+    # processes (the demo's SITL and daemon) inherit it.
     for var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
         os.environ.setdefault(var, "1")
     parser = build_parser()
