@@ -225,7 +225,8 @@ class Guidance:
         self.phase = Phase.TAKEOFF
         self.events: dict[str, float] = {}
         """Times [s] of the mission's milestones: ``takeoff``, ``explore`` (scan done),
-        ``covered``, ``home`` (landing starts), ``done`` (landed)."""
+        ``views`` (the first viewpoint goal), ``covered``, ``home`` (landing starts), ``done``
+        (landed)."""
         self.goal_enu_m: np.ndarray | None = None
         self.path: WaypointPath | None = None
         self.solution: MpcSolution | None = None
