@@ -204,8 +204,8 @@ def run_mission(
     figures["coverage_times_s"] = {mark: round(max(0.0, t_mark - t_takeoff), 2)
                                    for mark, t_mark in reached.items()}
     t_views = ev.get("views")
-    figures["views_from_s"] = None if t_views is None else round(max(0.0, t_views - t_takeoff),
-                                                                  2)
+    figures["views_from_s"] = (None if t_views is None
+                               else round(max(0.0, t_views - t_takeoff), 2))
     figures["coverage_at_views"] = coverage_at_views
     mt = figures["mission_time_s"]
     figures["exploration_rate_voxels_per_s"] = explored_at_cov / mt if mt else 0.0

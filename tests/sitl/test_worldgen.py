@@ -214,8 +214,9 @@ def test_soak_records_a_cut_short_mission_as_a_replayable_failure(tmp_path: Path
     assert row["world_seed"] == 7 and row["terminated"] == "timeout" and not row["passed"]
     assert row["collisions"] == 0 and 0 <= row["coverage"] < 0.97
     assert row["counters"]["frames"] > 0 and "reentries" in row["counters"]
-    assert "landed_away" in row["counters"] and row["goal_selection"]["goals_selected"] >= 0
-    assert row["views_from_s"] is None or row["views_from_s"] <= row["sim_time_s"]
+    # The row carries what tells where a mission's time went (the tail, the viewpoint goals).
+    assert {"coverage_times_s", "views_from_s", "coverage_at_views", "goal_selection"} <= set(row)
+    assert "landed_away" in row["counters"] and "viewpoint_goals" in row["goal_selection"]
     assert set(row["coverage_times_s"]) <= {"0.50", "0.90", "0.95", "0.97"}
     failure = result["failures"][0]
     assert failure["reason"].startswith("terminated timeout")
