@@ -594,8 +594,12 @@ class TrajectoryParams:
     breach up to a bound, at a high cost) made more solves feasible but let a receding horizon
     ride a breach from solve to solve: a reckless mission hit a box in a hairpin turn, softened by
     0.11-0.14 m for a second on end. Here a plan never goes farther out than the vehicle
-    already is. In [0, 0.25] (0: the paper's hard constraint from the first step).
-    Default 0.1."""
+    already is, or than the quickest stop from its state takes it: a face that stop would
+    cross by at most this much (a start inside, moving or accelerating toward the face nearer
+    than it can stop) is moved out to the stop's path and 3 cm on, never more than this much,
+    step by step over the first stride (each axis braked at the jerk bound within its
+    acceleration bounds; a stop, unlike a slack, cannot be ridden from solve to solve). In
+    [0, 0.25] (0: the paper's hard constraint from the first step). Default 0.1."""
     corridor_lag: float = 0.0
     """Addition, off by default: when the QP has no usable solution, it is solved once more
     with each step's corridor taken at the arc length a clock slower by 1 + this would have

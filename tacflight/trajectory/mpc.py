@@ -33,7 +33,9 @@ Constraints (rows of A, l <= A z <= u; per step j = 1 … N the rows are grouped
   outside a bound must not make the problem infeasible);
 * collision (17): the n_coll half-spaces of a corridor (:mod:`tacflight.trajectory.corridor`)
   (over the first stride, a face the initial position lies at most
-  ``corridor_start_tolerance_m`` outside of is moved out to it, as for the bounds above)
+  ``corridor_start_tolerance_m`` outside of is moved out to it, as for the bounds above, and
+  a face that the quickest stop from the initial state would cross by at most as much is
+  moved out to that stop's path, :func:`_brake_axis`)
   on r_j (with ``tracking_lag_s`` τ > 0 on r_j + τ (ṙ_{j-k} - ṙ_j), where the autopilot will
   have the vehicle, see that parameter): step j gets
   the corridor of the path segment the vehicle is due on at t + j ΔT (arc length
@@ -186,6 +188,16 @@ had checked out failed instead; 2e-4 and 3e-4 still lost one on the warehouse (r
 1,108 solves). And at 1e-3 the hover 6 cm outside a corridor face, which the first stride's
 widened face makes feasible (``corridor_start_tolerance_m``), is found infeasible: the very
 recovery that face is widened for."""
+
+
+_BRAKE_MARGIN_M = 0.03
+"""A first-stride collision face moved out to where the start's quickest stop carries the
+vehicle (``corridor_start_tolerance_m``) goes this much [m] farther, within the tolerance. At
+the stop itself the feasible set is thin and OSQP does not converge: of five cold starts
+0.05-0.2 m short of a face at 0.3-0.7 m/s, none converged in 2,000 iterations at 1 or 2 cm,
+four at 5 cm (550-2,000). Office, tactical, the first 120 s (1,108 solves), one run each
+(missions are chaotic): 48 failed with no face moved for the stop, 15 at 1 cm, 3 at 2 cm,
+1 at 3 cm, 4 at 5 cm."""
 
 
 class MpcInfeasible(RuntimeError):
@@ -1094,9 +1106,20 @@ class TacticalMpc:
             # outward velocity is braked within the window: that much is the model's.
             n_v0 = self.normals @ x0[VEL]
             at_start = self.normals @ x0[POS] + p.tracking_lag_s * np.maximum(n_v0, 0.0)
+            built = corr_hi[first].copy()
+            out = (at_start > built) & (at_start <= built + tol)
+            corr_hi[first] = np.where(out, at_start, built)
+            # A start inside, but nearer a face than it can stop (moving or accelerating
+            # toward it): the face is moved out to where the quickest stop takes the vehicle
+            # (and _BRAKE_MARGIN_M on), never more than the tolerance past the face as built.
+            # Of the office's first 1,108 tactical solves 48 failed without it; slack on the
+            # first stride's faces alone made 47 of them feasible (8 were already), from 5 mm
+            # to 0.53 m.
+            brake = self._brake_rows(x0)
             first_hi = corr_hi[first]
-            out = (at_start > first_hi) & (at_start <= first_hi + tol)
-            corr_hi[first] = np.where(out, at_start, first_hi)
+            widen = (brake > first_hi) & (brake <= built + tol)
+            corr_hi[first] = np.where(
+                widen, np.minimum(brake + _BRAKE_MARGIN_M, built + tol), first_hi)
         blk_hi[:, c0 : c0 + self.n_corr_rows] = corr_hi
         if self.n_env_rows:
             e0 = c0 + self.n_corr_rows
@@ -1114,6 +1137,39 @@ class TacticalMpc:
         blk_lo[:, -1] = -p.max_yaw_accel_rad_s2
         blk_hi[:, -1] = p.max_yaw_accel_rad_s2
         return lo, hi
+
+    def _brake_rows(self, x0: np.ndarray) -> np.ndarray:
+        """The first stride's collision-row values n·(r_j + τ (ṙ_{j-k} - ṙ_j)) (n_t, n_coll)
+        along the quickest stop of every axis from the initial state ``x0`` (local): the jerk at
+        its bound, the acceleration within its box (:func:`_brake_axis`), after half a step
+        at the initial jerk. The QP's jerk is a state and its input holds over a step, so it
+        starts (and ends) a brake about half a step late: against the best brake of the
+        discrete model (13) itself (a linear program over its inputs, 300 random starts
+        toward a face), this estimate of the worst row is 0.4 cm under to 5 cm over (median
+        1.3 cm over); braking at once, it was up to 24 cm under."""
+        p = self.params
+        n_t, dt = p.steps_per_stride, p.dt_s
+        h = 0.5 * dt
+        times = [dt * j - h for j in range(1, n_t + 1)]
+        a_lo = (-p.max_accel_m_s2, -p.max_accel_m_s2, self._acc_z_bounds[0])
+        a_hi = (p.max_accel_m_s2, p.max_accel_m_s2, self._acc_z_bounds[1])
+        pos = np.empty((n_t + 1, 3))
+        vel = np.empty((n_t + 1, 3))
+        pos[0] = 0.0
+        vel[0] = x0[VEL]
+        for axis in range(3):
+            v, a, jerk = (float(x0[VEL.start + axis]), float(x0[ACC.start + axis]),
+                          float(x0[JERK.start + axis]))
+            p_h = ((jerk * h / 6.0 + a / 2.0) * h + v) * h
+            v_h = (jerk * h / 2.0 + a) * h + v
+            a_h = jerk * h + a
+            lo, hi = min(a_lo[axis], a_h), max(a_hi[axis], a_h)
+            moved, speeds = _brake_axis(v_h, a_h, p.max_jerk_m_s3, lo, hi, times)
+            pos[1:, axis] = p_h + np.asarray(moved)
+            vel[1:, axis] = speeds
+        pos += x0[POS]
+        back = vel[np.maximum(np.arange(1, n_t + 1) - self.lag_window_steps, 0)]
+        return (pos[1:] + p.tracking_lag_s * (back - vel[1:])) @ self.normals.T
 
     def _warm_start(self, x0: np.ndarray, t_s: float) -> tuple[np.ndarray, np.ndarray]:
         """The warm start: the previous inputs λ re-simulated through (13) from the new initial
@@ -1166,6 +1222,58 @@ class TacticalMpc:
         if k_env < self.n_env_rows:
             return f"tilt envelope row {k_env} at step {step}"
         return f"horizontal speed row {k_env - self.n_env_rows} at step {step}"
+
+
+def _brake_axis(v0: float, a0: float, jerk: float, a_lo: float, a_hi: float,
+                times: list[float]) -> tuple[list[float], list[float]]:
+    """Displacement and velocity at ``times`` (>= 0) [s] of the quickest stop of one axis from
+    velocity ``v0`` and acceleration ``a0``: the jerk at ±``jerk``, the acceleration within
+    [``a_lo``, ``a_hi``] (which hold ``a0``); at rest once the velocity reaches 0.
+
+    Moving forward (v0 > 0, or at rest and accelerating forward), the brake lowers the
+    acceleration at -jerk to -A and raises it back at +jerk, so that it reaches 0 as the
+    velocity does: along a ramp v(a) = v0 - (a² - a0²) / (2 jerk), and the last ramp takes off
+    A² / (2 jerk), so A² = jerk v0 + a0² / 2. If A exceeds the deceleration bound D, the
+    acceleration holds at -D in between. If a ramp of the acceleration to 0 alone would
+    reverse the velocity, the brake is that ramp, cut where the velocity is 0.
+    """
+    sign = 1.0 if (v0 > 0.0 or (v0 == 0.0 and a0 > 0.0)) else -1.0
+    v, a = sign * v0, sign * a0
+    decel = -a_lo if sign > 0 else a_hi
+    segments: list[tuple[float, float]] = []  # (duration [s], jerk)
+    if v == 0.0 and a == 0.0:
+        pass
+    elif v + a * abs(a) / (2.0 * jerk) <= 0.0:
+        segments.append(((-a - math.sqrt(max(a * a - 2.0 * jerk * v, 0.0))) / jerk, jerk))
+    else:
+        peak = min(math.sqrt(jerk * v + 0.5 * a * a), decel)
+        segments.append(((a + peak) / jerk, -jerk))
+        v1 = v - (peak * peak - a * a) / (2.0 * jerk)
+        hold = (v1 - peak * peak / (2.0 * jerk)) / peak if peak > 0.0 else 0.0
+        if hold > 0.0:
+            segments.append((hold, 0.0))
+        segments.append((peak / jerk, jerk))
+    starts = []  # (start time, position, velocity, acceleration, duration, jerk)
+    t_s, p_s, v_s, a_s = 0.0, 0.0, v, a
+    for duration, j in segments:
+        duration = max(duration, 0.0)
+        starts.append((t_s, p_s, v_s, a_s, duration, j))
+        p_s += ((j * duration / 6.0 + a_s / 2.0) * duration + v_s) * duration
+        v_s += (j * duration / 2.0 + a_s) * duration
+        a_s += j * duration
+        t_s += duration
+    pos, vel = [], []
+    for t in times:
+        for t0, p0, vs, a_0, duration, j in starts:
+            if t <= t0 + duration:
+                dt = t - t0
+                pos.append(sign * (((j * dt / 6.0 + a_0 / 2.0) * dt + vs) * dt + p0))
+                vel.append(sign * ((j * dt / 2.0 + a_0) * dt + vs))
+                break
+        else:
+            pos.append(sign * p_s)
+            vel.append(0.0)
+    return pos, vel
 
 
 class PathFollower:

@@ -6,6 +6,8 @@ import math
 
 import numpy as np
 import pytest
+import scipy.sparse as sp
+from scipy.optimize import linprog
 
 from tacflight.mapping import OCCUPIED, VoxelMap
 from tacflight.params import MapParams, TrajectoryParams, VehicleParams, load_config
@@ -20,6 +22,7 @@ from tacflight.trajectory import (
     final_accel_magnitude,
 )
 from tacflight.trajectory.model import ACC, JERK, POS, VEL, YAW, YAW_RATE
+from tacflight.trajectory.mpc import _brake_axis
 
 VEHICLE = VehicleParams()
 TACTICAL = load_config("trajectory/tactical").trajectory
@@ -598,6 +601,100 @@ def test_only_the_faces_a_start_lies_outside_of_are_widened() -> None:
         for r in rows:
             k = int(mpc.describe_row(int(r)).split()[3])
             assert bounds[0][r] == pytest.approx(at_start[k]) and bounds[0][r] > bounds[1][r]
+
+
+@pytest.mark.parametrize("sign", [1.0, -1.0])
+def test_the_quickest_stop_of_an_axis_against_hand_computation(sign: float) -> None:
+    times = [0.0, 0.2, 1.0 / 3.0, 8.0 / 15.0, 1.0]
+    # 1 m/s, jerk 15 m/s³, deceleration bound 3 m/s²: the acceleration ramps to -3 in 0.2 s
+    # (0.18 m, 0.7 m/s left), holds for 2/15 s until 0.3 m/s are left (the last ramp's share,
+    # 3² / (2 · 15)), and ramps back to 0 in 0.2 s as the velocity reaches 0: 4/15 m in all.
+    pos, vel = _brake_axis(sign * 1.0, 0.0, 15.0, -3.0, 3.0, times)
+    np.testing.assert_allclose(pos, sign * np.array([0.0, 0.18, 0.74 / 3.0, 4.0 / 15.0,
+                                                     4.0 / 15.0]), atol=1e-12)
+    np.testing.assert_allclose(vel, sign * np.array([1.0, 0.7, 0.3, 0.0, 0.0]), atol=1e-12)
+    # No deceleration bound in reach: A = √15, the two ramps of A / 15 s each, 1/√15 m.
+    pos, vel = _brake_axis(sign * 1.0, 0.0, 15.0, -10.0, 10.0, [2.0 / math.sqrt(15.0), 2.0])
+    np.testing.assert_allclose(pos, sign / math.sqrt(15.0) * np.ones(2), atol=1e-12)
+    np.testing.assert_allclose(vel, [0.0, 0.0], atol=1e-12)
+    # Braking hard already at 0.1 m/s: ramping the acceleration to 0 stops it on the way,
+    # at t = (3 - √6) / 15.
+    t_stop = (3.0 - math.sqrt(6.0)) / 15.0
+    pos, vel = _brake_axis(sign * 0.1, sign * -3.0, 15.0, -3.0, 3.0, [t_stop, 1.0])
+    x_stop = 0.1 * t_stop - 1.5 * t_stop**2 + 2.5 * t_stop**3
+    np.testing.assert_allclose(pos, sign * np.array([x_stop, x_stop]), atol=1e-12)
+    np.testing.assert_allclose(vel, [0.0, 0.0], atol=1e-12)
+    # Still accelerating toward the face: it runs on farther than from the speed alone.
+    ahead, _ = _brake_axis(sign * 1.0, sign * 2.0, 15.0, -3.0, 3.0, [1.0])
+    assert sign * ahead[0] > 4.0 / 15.0 + 0.1
+    assert _brake_axis(0.0, 0.0, 15.0, -3.0, 3.0, [0.0, 0.5]) == ([0.0, 0.0], [0.0, 0.0])
+
+
+def qp_is_feasible(mpc: TacticalMpc) -> bool:
+    """Whether the constraints l <= A z <= u of ``mpc``'s last QP hold anywhere (a linear
+    program, exact where OSQP's iterations are not)."""
+    _, _, a, lo, hi = mpc.last_qp
+    a = sp.csr_matrix(a)
+    eq = lo == hi
+    up, down = ~eq & (hi < 1e20), ~eq & (lo > -1e20)
+    res = linprog(np.zeros(a.shape[1]), A_ub=sp.vstack([a[up], -a[down]]),
+                  b_ub=np.concatenate([hi[up], -lo[down]]), A_eq=a[eq], b_eq=lo[eq],
+                  bounds=(None, None), method="highs")
+    return res.status == 0
+
+
+def test_a_start_nearer_a_face_than_it_can_stop_widens_that_face_to_the_stop() -> None:
+    # The face at 0.5 (a wall at x = 1, collision radius 0.5); the vehicle 0.1 m short of it at
+    # 0.3 m/s toward it, on a path leading away. Its quickest stop (jerk and acceleration at
+    # their bounds) ends near the face and the lag term's row runs past it: the hard QP has no
+    # solution, and the start tolerance lets the first stride follow the stop.
+    wall = wall_ahead(1.0)
+    path = WaypointPath(np.array([[0.4, 0.0, 1.2], [-3.0, 0.0, 1.2]]))
+    chi0 = chi_from_kinematics([0.4, 0.0, 1.2], [0.3, 0.0, 0.0], yaw_rad=math.pi)
+    hard = TacticalMpc(dataclasses.replace(TACTICAL, corridor_start_tolerance_m=0.0), VEHICLE)
+    with contextlib.suppress(MpcInfeasible):  # posed all the same
+        hard.plan(0.0, chi0, path, 0.0, wall, max_iter=1)
+    assert not qp_is_feasible(hard)
+    # Cold, OSQP needs more than its 2,000 iterations on this thin problem (in flight the
+    # solves are warm, and the guidance's recovery solve has osqp_recovery_max_iter).
+    mpc = TacticalMpc(TACTICAL, VEHICLE)
+    sol = mpc.plan(0.0, chi0, path, 0.0, wall, max_iter=TACTICAL.osqp_recovery_max_iter)
+    assert qp_is_feasible(mpc)
+    n_t, tau, k = TACTICAL.steps_per_stride, TACTICAL.tracking_lag_s, mpc.lag_window_steps
+    x, v = sol.states[:, 0], sol.states[:, 3]
+    rows = np.array([x[j] + tau * (v[max(j - k, 0)] - v[j]) for j in range(1, n_t + 1)])
+    assert rows.max() > 0.5 + 0.005  # it needed the room
+    assert rows.max() <= 0.5 + TACTICAL.corridor_start_tolerance_m + 0.01
+    assert x[n_t + 1:].max() <= 0.5 + 0.01  # from the second stride the corridor holds
+    # Against the hard QP from the same start, only first-stride collision rows were widened,
+    # each by at most the tolerance; from the same place at rest nothing is.
+    widened, unwidened = mpc.last_qp[4], hard.last_qp[4]
+    changed = np.flatnonzero(widened != unwidened)
+    assert changed.size > 0
+    for r in changed:
+        name = mpc.describe_row(int(r))
+        assert name.startswith("collision half-space (17)"), name
+        assert int(name.rsplit(" ", 1)[1]) <= n_t, name
+        assert 0.0 < widened[r] - unwidened[r] <= TACTICAL.corridor_start_tolerance_m + 1e-9
+    rest_chi = chi_from_kinematics([0.4, 0.0, 1.2], yaw_rad=math.pi)
+    for m in (mpc, hard):
+        m.plan(0.0, rest_chi, path, 0.0, wall)
+    np.testing.assert_array_equal(mpc.last_qp[4], hard.last_qp[4])
+
+
+def test_a_stop_past_the_tolerance_is_not_widened_for() -> None:
+    # At 1.3 m/s from 0.2 m short of the face the quickest stop runs 0.2 m past it: no face
+    # moves by more than the tolerance, and the QP has no solution.
+    path = WaypointPath(np.array([[0.3, 0.0, 1.2], [-3.0, 0.0, 1.2]]))
+    chi0 = chi_from_kinematics([0.3, 0.0, 1.2], [1.3, 0.0, 0.0], yaw_rad=math.pi)
+    hard = dataclasses.replace(TACTICAL, corridor_start_tolerance_m=0.0)
+    mpcs = [TacticalMpc(params, VEHICLE) for params in (TACTICAL, hard)]
+    for mpc in mpcs:
+        with pytest.raises(MpcInfeasible):
+            mpc.plan(0.0, chi0, path, 0.0, wall_ahead(1.0))
+    widened, built = mpcs[0].last_qp[4], mpcs[1].last_qp[4]
+    assert np.all(widened - built <= TACTICAL.corridor_start_tolerance_m + 1e-9)
+    assert not qp_is_feasible(mpcs[0])
 
 
 def test_the_start_tolerance_is_bounded() -> None:
