@@ -1153,23 +1153,20 @@ class TacticalMpc:
         times = [dt * j - h for j in range(1, n_t + 1)]
         a_lo = (-p.max_accel_m_s2, -p.max_accel_m_s2, self._acc_z_bounds[0])
         a_hi = (p.max_accel_m_s2, p.max_accel_m_s2, self._acc_z_bounds[1])
-        pos = np.empty((n_t + 1, 3))
-        vel = np.empty((n_t + 1, 3))
-        pos[0] = 0.0
+        pos = np.empty((n_t, 3))  # steps 1 … n_t
+        vel = np.empty((n_t + 1, 3))  # steps 0 … n_t
         vel[0] = x0[VEL]
         for axis in range(3):
             v, a, jerk = (float(x0[VEL.start + axis]), float(x0[ACC.start + axis]),
                           float(x0[JERK.start + axis]))
-            p_h = ((jerk * h / 6.0 + a / 2.0) * h + v) * h
-            v_h = (jerk * h / 2.0 + a) * h + v
-            a_h = jerk * h + a
+            p_h, v_h, a_h = _const_jerk(0.0, v, a, jerk, h)
             lo, hi = min(a_lo[axis], a_h), max(a_hi[axis], a_h)
             moved, speeds = _brake_axis(v_h, a_h, p.max_jerk_m_s3, lo, hi, times)
-            pos[1:, axis] = p_h + np.asarray(moved)
+            pos[:, axis] = p_h + np.asarray(moved)
             vel[1:, axis] = speeds
         pos += x0[POS]
         back = vel[np.maximum(np.arange(1, n_t + 1) - self.lag_window_steps, 0)]
-        return (pos[1:] + p.tracking_lag_s * (back - vel[1:])) @ self.normals.T
+        return (pos + p.tracking_lag_s * (back - vel[1:])) @ self.normals.T
 
     def _warm_start(self, x0: np.ndarray, t_s: float) -> tuple[np.ndarray, np.ndarray]:
         """The warm start: the previous inputs λ re-simulated through (13) from the new initial
@@ -1249,7 +1246,7 @@ def _brake_axis(v0: float, a0: float, jerk: float, a_lo: float, a_hi: float,
         peak = min(math.sqrt(jerk * v + 0.5 * a * a), decel)
         segments.append(((a + peak) / jerk, -jerk))
         v1 = v - (peak * peak - a * a) / (2.0 * jerk)
-        hold = (v1 - peak * peak / (2.0 * jerk)) / peak if peak > 0.0 else 0.0
+        hold = (v1 - peak * peak / (2.0 * jerk)) / peak  # peak > 0: v > 0 or a > 0
         if hold > 0.0:
             segments.append((hold, 0.0))
         segments.append((peak / jerk, jerk))
@@ -1258,22 +1255,27 @@ def _brake_axis(v0: float, a0: float, jerk: float, a_lo: float, a_hi: float,
     for duration, j in segments:
         duration = max(duration, 0.0)
         starts.append((t_s, p_s, v_s, a_s, duration, j))
-        p_s += ((j * duration / 6.0 + a_s / 2.0) * duration + v_s) * duration
-        v_s += (j * duration / 2.0 + a_s) * duration
-        a_s += j * duration
+        p_s, v_s, a_s = _const_jerk(p_s, v_s, a_s, j, duration)
         t_s += duration
     pos, vel = [], []
     for t in times:
-        for t0, p0, vs, a_0, duration, j in starts:
+        for t0, p0, v_0, a_0, duration, j in starts:
             if t <= t0 + duration:
-                dt = t - t0
-                pos.append(sign * (((j * dt / 6.0 + a_0 / 2.0) * dt + vs) * dt + p0))
-                vel.append(sign * ((j * dt / 2.0 + a_0) * dt + vs))
+                p_t, v_t, _ = _const_jerk(p0, v_0, a_0, j, t - t0)
+                pos.append(sign * p_t)
+                vel.append(sign * v_t)
                 break
         else:
             pos.append(sign * p_s)
             vel.append(0.0)
     return pos, vel
+
+
+def _const_jerk(p0: float, v0: float, a0: float, jerk: float, dt: float
+                ) -> tuple[float, float, float]:
+    """Position, velocity and acceleration ``dt`` [s] on from (p0, v0, a0) at constant jerk."""
+    return (((jerk * dt / 6.0 + a0 / 2.0) * dt + v0) * dt + p0,
+            (jerk * dt / 2.0 + a0) * dt + v0, jerk * dt + a0)
 
 
 class PathFollower:
