@@ -166,6 +166,9 @@ class GuidanceCounters:
     mpc_corridor_retries: int = 0
     """MPC solves retried with the corridors of a slower clock
     (``trajectory.corridor_lag``)."""
+    mpc_reanchored: int = 0
+    """Failed MPC solves rescued by a retry with the path's clock set back to the plan's start
+    (``trajectory.clock_reanchor_lead_m``)."""
     mpc_recovery_solves: int = 0
     """MPC solves retried with ``trajectory.osqp_recovery_max_iter`` iterations (the vehicle at
     rest, the path about to be given up)."""
@@ -1060,12 +1063,15 @@ class Guidance:
                max_iter: int | None = None) -> MpcSolution | None:
         """One MPC plan along the follower's path (None: infeasible); OSQP's own run time of
         its solves goes to :attr:`times` as stage ``osqp``."""
-        assert self._follower is not None
+        follower = self._follower
+        assert follower is not None
+        rescued = follower.n_reanchored
         try:
-            return self._follower.plan(t, chi0, self._obstacles, limit, max_iter=max_iter)
+            return follower.plan(t, chi0, self._obstacles, limit, max_iter=max_iter)
         except MpcInfeasible:
             return None
         finally:
+            self.counters.mpc_reanchored += follower.n_reanchored - rescued
             if self.mpc.last_osqp_s is not None:
                 self.times.add("osqp", self.mpc.last_osqp_s)
 

@@ -610,6 +610,19 @@ class TrajectoryParams:
     With 1, the office's tactical mission took 316 s against 308 s, and five soak missions in
     halls of 3.7-3.9 m took 2,920 s against 2,620 s, all covered (seed 0, one run each): it
     stays off until that cost is understood. >= 0. Default 0 (no retry)."""
+    clock_reanchor_lead_m: float = 0.1
+    """Addition: when the QP has no usable solution and the path's clock is more than this
+    [m] ahead of where the plan starts (the arc length of the path point nearest the initial
+    position, looked for up to 1 m behind the clock), the clock is set back to there and the
+    QP solved once more, warm as the first; if that plan is used, the clock runs on from
+    there. Each step's corridor is the segment's that the clock is due on: a vehicle slower
+    than its clock (from a hover, braking for a face, turning its yaw) fell 0.07-0.08 m
+    further behind every tick, the corridors due beyond the next corner went out of its
+    reach, and the QP was infeasible (hall, reckless, first 150 s: 13 failed solves, the clock
+    0.24-0.84 m ahead; the successful ones a median 0.09 m behind). Setting the clock back on
+    every solve instead (a governor at 0.25 m) halved the failures but slowed whole missions
+    by 14-38 %: a clock held back draws the plans slower, which holds it back further. >= 0;
+    0 turns the retry off. Default 0.1."""
     corridor_half_width_m: float = 1.0
     """The corridor of a path segment lies within the segment's axis-aligned bounding box grown
     by this much [m]; obstacle points are gathered in it grown by ``collision_radius_m``
@@ -716,6 +729,7 @@ class TrajectoryParams:
         check_range(f"{p}.corridor_start_tolerance_m", self.corridor_start_tolerance_m, 0.0,
                     0.25)
         check_nonnegative(f"{p}.corridor_lag", self.corridor_lag)
+        check_nonnegative(f"{p}.clock_reanchor_lead_m", self.clock_reanchor_lead_m)
         check_range(f"{p}.tracking_lag_s", self.tracking_lag_s, 0.0, 1.0)
         check_range(f"{p}.tracking_lag_window_s", self.tracking_lag_window_s, self.dt_s,
                     10.0)

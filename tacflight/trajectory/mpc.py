@@ -42,7 +42,9 @@ Constraints (rows of A, l <= A z <= u; per step j = 1 … N the rows are grouped
   s(τ + j ΔT); with ``corridor_lag`` > 0, off by default, a QP with no usable solution is
   solved once more with the corridors at s(τ + j ΔT / (1 + ``corridor_lag``)), for a vehicle
   that cannot keep up with the clock, and a :class:`PathFollower` then runs its clock that
-  much slower until the next plan).
+  much slower until the next plan; a :class:`PathFollower` whose clock has run more than
+  ``clock_reanchor_lead_m`` ahead of the plan's start retries a failed solve once with the
+  clock set back to there).
   Corridors are built on the planner's segments, which are clear
   of obstacles, never on chords between stride ends (those cut corners), and are cached until
   the path or the map changes; since their normals are fixed, a step's corridor lives in the
@@ -602,6 +604,15 @@ class TacticalMpc:
         self._prev = None
         self._prev_y = None
         self._older = None
+
+    def warm_state(self) -> tuple[Any, ...]:
+        """What the next solve starts from (the previous solutions and duals), for
+        :meth:`restore_warm` after a failed solve (which :meth:`reset` the solver)."""
+        return self._prev, self._prev_y, self._older
+
+    def restore_warm(self, state: tuple[Any, ...]) -> None:
+        """Start the next solve from ``state`` (:meth:`warm_state`)."""
+        self._prev, self._prev_y, self._older = state
 
     @property
     def last_qp(self) -> tuple[sp.csc_matrix, np.ndarray, sp.csc_matrix, np.ndarray,
@@ -1278,6 +1289,12 @@ def _const_jerk(p0: float, v0: float, a0: float, jerk: float, dt: float
             (jerk * dt / 2.0 + a0) * dt + v0, jerk * dt + a0)
 
 
+_REANCHOR_LOOKBACK_M = 1.0
+"""How far behind the clock [m] the re-anchoring retry (:meth:`PathFollower.plan`) looks for
+the initial position's nearest path point: past the 0.84 m the clock ran ahead of failed
+solves, short of most U-turns' other leg."""
+
+
 class PathFollower:
     """Receding-horizon use of :class:`TacticalMpc` along one path: the progress clock.
 
@@ -1298,6 +1315,10 @@ class PathFollower:
         self.limited = False
         """Whether the last :meth:`plan` had its progress held at its limit."""
         self._last_s = self.progress0_m
+        self.n_reanchor_tries = 0
+        """Failed solves retried with the clock set back (``clock_reanchor_lead_m``)..."""
+        self.n_reanchored = 0
+        """... and of them, those whose retry was used."""
 
     def progress_at(self, t_s: float) -> float:
         """s at time ``t_s`` [s], [m]."""
@@ -1310,7 +1331,11 @@ class PathFollower:
         """:meth:`TacticalMpc.plan` at the progress due at ``t_s``. With ``limit_m`` [m] the
         path counts as ending there; progress due beyond it is held at it, or at the progress
         of the previous plan if the limit lies behind that (the clock stops, never runs back,
-        and runs on once the limit moves on). ``max_iter``: as for :meth:`TacticalMpc.plan`."""
+        and runs on once the limit moves on). ``max_iter``: as for :meth:`TacticalMpc.plan`.
+
+        A solve with no usable solution, its clock more than ``clock_reanchor_lead_m`` ahead
+        of the path point nearest the initial position, is retried once from there; the clock
+        is set back to it if the retry is used."""
         s = self.progress_at(t_s)
         self.limited = False
         if limit_m is not None and s > limit_m:
@@ -1321,14 +1346,48 @@ class PathFollower:
             limit_m = max(float(limit_m), s)
             self.limited = True
         self._last_s = s
-        sol = self.mpc.plan(t_s, chi0, self.path, s, obstacles, limit_m=limit_m,
-                            max_iter=max_iter)
+        warm = self.mpc.warm_state()
+        try:
+            sol = self.mpc.plan(t_s, chi0, self.path, s, obstacles, limit_m=limit_m,
+                                max_iter=max_iter)
+        except MpcInfeasible:
+            retried = self._reanchored(t_s, chi0, obstacles, limit_m, max_iter, s, warm)
+            if retried is None:
+                raise
+            sol = retried
         if sol.corridors_lagged:
             # The plan keeps to the corridors of a clock slower by 1 + corridor_lag: until
             # the next plan, the clock runs that much slower too, so the next one starts
             # where this one is due, not where the vehicle cannot yet be.
             lag = self.mpc.params.corridor_lag
             self.held_s += self.mpc.params.replan_period_s * lag / (1.0 + lag)
+        return sol
+
+    def _reanchored(self, t_s: float, chi0: np.ndarray, obstacles: ObstacleQuery,
+                    limit_m: float | None, max_iter: int | None, s_m: float,
+                    warm: tuple[Any, ...]) -> MpcSolution | None:
+        """After a failed solve at progress ``s_m``: if the clock is more than
+        ``clock_reanchor_lead_m`` ahead of the path point nearest the initial position, the
+        solve once more from there (warm from ``warm``), the clock set back to it if that
+        plan is used; None if not tried or failed too."""
+        lead_min = self.mpc.params.clock_reanchor_lead_m
+        if lead_min <= 0.0:
+            return None
+        here = self.path.project(np.asarray(chi0, dtype=float)[0:3],
+                                 s_m - _REANCHOR_LOOKBACK_M, s_m)
+        if s_m - here <= lead_min:
+            return None
+        self.n_reanchor_tries += 1
+        self.mpc.restore_warm(warm)
+        try:
+            sol = self.mpc.plan(t_s, chi0, self.path, here, obstacles, limit_m=limit_m,
+                                max_iter=max_iter)
+        except MpcInfeasible:
+            return None
+        clock = self.mpc.clock_for(self.path)
+        self.held_s += float(clock.time_at(s_m)) - float(clock.time_at(here))
+        self._last_s = here
+        self.n_reanchored += 1
         return sol
 
     @property

@@ -767,6 +767,55 @@ def test_a_hover_beside_the_next_corridor_retries_with_a_slower_clock_and_keeps_
     assert chi[1] < 11.0  # through the door
 
 
+@pytest.mark.parametrize("preset", ["tactical", "reckless"])
+@pytest.mark.parametrize("lead_m", [0.3, 0.8])
+def test_a_clock_ahead_of_a_hover_is_set_back_when_the_qp_fails(preset: str,
+                                                                lead_m: float) -> None:
+    # Hovering on the path 1.3 m before a turn into the door, with the clock lead_m further
+    # on: the steps are due in the door's corridor (x 24.8-25.2) sooner than the vehicle can
+    # get there from rest, and the QP fails. Retried from where the vehicle is along the
+    # path, it is solved, clear of the wall, and the clock goes on from there.
+    params = TACTICAL if preset == "tactical" else RECKLESS
+    assert 0.0 < params.clock_reanchor_lead_m < lead_m
+    walls = door_wall()
+    path = WaypointPath(np.array([[22.0, 12.4, 0.9], [24.9, 12.4, 0.9], [24.9, 10.0, 0.9],
+                                  [24.9, 8.0, 0.9]]))
+    here = 1.6
+    chi0 = chi_from_kinematics(path.at(here), yaw_rad=0.0)
+    off = PathFollower(TacticalMpc(dataclasses.replace(params, clock_reanchor_lead_m=0.0),
+                                   VEHICLE), path, 0.0, here + lead_m)
+    with pytest.raises(MpcInfeasible):
+        off.plan(0.0, chi0, walls)
+    assert off.n_reanchor_tries == 0
+    follower = PathFollower(TacticalMpc(params, VEHICLE), path, 0.0, here + lead_m)
+    sol = follower.plan(0.0, chi0, walls)
+    assert (follower.n_reanchor_tries, follower.n_reanchored) == (1, 1)
+    assert sol.progress_m == pytest.approx(here, abs=1e-6)
+    assert follower.last_progress_m == pytest.approx(here, abs=1e-6)
+    assert follower.progress_at(0.0) == pytest.approx(here, abs=1e-6)
+    assert follower.progress_at(1.0) > here + 0.2  # and runs on
+    d = np.linalg.norm(sol.states[:, None, POS] - walls.points_m[None, :, :], axis=2)
+    assert d.min() >= params.collision_radius_m - 0.05
+
+
+def test_a_failure_with_the_clock_not_ahead_is_not_retried() -> None:
+    # The hover beside the door's corridor (below): the clock is where the vehicle is, so
+    # there is nothing to set back, and the failure stands.
+    start = [24.66, 12.04, 0.9]
+    path = WaypointPath(np.array([start, [24.9, 11.9, 0.9], [24.9, 10.3, 0.9],
+                                  [24.9, 8.0, 0.9]]))
+    follower = PathFollower(TacticalMpc(TACTICAL, VEHICLE), path, 0.0)
+    with pytest.raises(MpcInfeasible):
+        follower.plan(0.0, chi_from_kinematics(start, yaw_rad=-math.pi / 2), door_wall())
+    assert follower.n_reanchor_tries == 0
+
+
+def test_the_clock_reanchor_lead_is_a_nonnegative_number() -> None:
+    for bad in (-0.1, float("nan"), float("inf")):
+        with pytest.raises(ValueError, match="trajectory.clock_reanchor_lead_m"):
+            dataclasses.replace(TACTICAL, clock_reanchor_lead_m=bad)
+
+
 def test_the_corridor_lag_is_a_nonnegative_number() -> None:
     for bad in (-0.5, float("nan")):
         with pytest.raises(ValueError, match="trajectory.corridor_lag"):
