@@ -259,6 +259,8 @@ class Guidance:
         self._looked_at: np.ndarray | None = None  # where the last look-around was
         self._creep: tuple[float, float] | None = None  # (t0, limit at t0): last resort
         self._unseen_point: np.ndarray | None = None  # the first unseen point on the path
+        self._near_offsets: np.ndarray | None = None  # voxel offsets of _unseen_nearby
+        self._near_ref: tuple[object, float] | None = None  # (its goal, threshold)
         self._footprint = self._footprint_offsets()
         self._clear_footprint_at_next_step = False
         self._hold_pos: np.ndarray | None = None
@@ -896,12 +898,16 @@ class Guidance:
         if unseen.any():
             self.map.set_state(ijk[unseen], FREE)
 
-    def _unseen_limit(self, t: float) -> float | None:
+    def _unseen_limit(self, t: float, pos: np.ndarray | None = None) -> float | None:
         """The arc length along the path the MPC may plan to (``guidance.
-        stop_short_of_unseen``): ``trajectory.collision_radius_m`` before the first sample
-        (every half voxel, from the progress due now to as far as a horizon can reach) whose
-        voxel is unexplored (it may lie behind the progress due now: the follower then holds
-        where it is); None if there is none."""
+        stop_short_of_unseen``), over the samples (every half voxel, from the progress due now,
+        or from the vehicle's position ``pos`` along the path if that is behind it, to as far
+        as a horizon can reach): ``trajectory.collision_radius_m`` before the first
+        sample whose voxel is unexplored (it may lie behind the progress due now: the follower
+        then holds where it is), and short of the first sample nearer than that radius to an
+        unexplored voxel of the flight band (:meth:`_unseen_nearby`: the vehicle does not
+        close in on space it has not seen, beside the path as well as on it); None if there
+        is neither."""
         follower, path = self._follower, self.path
         assert follower is not None and path is not None
         tp = self.config.trajectory
@@ -909,22 +915,88 @@ class Guidance:
         s_now = follower.progress_at(t)
         reach = tp.horizon_steps * tp.dt_s * tp.max_speed_m_s + tp.collision_radius_m
         s_to = min(path.length_m, s_now + reach)
-        samples = np.arange(s_now, s_to + 1e-9, 0.5 * grid.voxel_size_m)
+        step = 0.5 * grid.voxel_size_m
+        s_from = s_now if pos is None else min(s_now, path.project(pos, s_now - 1.0, s_now))
+        samples = np.arange(s_from, s_to + 1e-9, step)
         if samples.size == 0:
             return None
-        ijk = np.clip(grid.index_of(path.at(samples)), 0, np.asarray(grid.shape) - 1)
+        points = path.at(samples)
+        ijk = np.clip(grid.index_of(points), 0, np.asarray(grid.shape) - 1)
         unseen = self._snapshot.state[ijk[:, 0], ijk[:, 1], ijk[:, 2]] == UNEXPLORED
-        if not unseen.any():
+        limit: float | None = None
+        if unseen.any():
+            k = int(np.argmax(unseen))
+            limit = float(samples[k]) - tp.collision_radius_m
+            self._unseen_point = points[k].copy()
+        near = (self._unseen_nearby(points, ijk) if self.params.stop_short_of_unseen_beside
+                else None)
+        if near is not None:
+            k, voxel_centre = near
+            beside = float(samples[k]) - step
+            if limit is None or beside < limit:
+                limit = beside
+                self._unseen_point = voxel_centre
+        if limit is None:
             self._creep = None
             return None
-        k = int(np.argmax(unseen))
-        first = float(samples[k])
-        self._unseen_point = path.at(samples[k:k + 1])[0]
-        limit = first - tp.collision_radius_m
         if self._creep is not None:
             t0, s0 = self._creep
             limit = max(limit, s0 + self.params.creep_speed_m_s * (t - t0))
         return limit
+
+    def _unseen_nearby(self, points: np.ndarray, ijk: np.ndarray
+                       ) -> tuple[int, np.ndarray] | None:
+        """The first of the path samples ``points`` (S, 3) (voxels ``ijk``; the first is where
+        the vehicle is due or is) that lies nearer than ``trajectory.collision_radius_m`` to an
+        unexplored voxel centre of the flight band (or, for a goal whose first path starts
+        nearer than that, nearer than that start, less half a voxel, and at least the
+        planner's clearance), and that voxel's centre (3,); None if none does. The own
+        voxel's rule of :meth:`_unseen_limit` covers a sample inside unexplored space.
+
+        The planner and the MPC keep their distance from occupied voxels only; a face the
+        camera has not seen is free space to them (generated world 4, reckless: the path's
+        last 0.3 m went back toward a box face the camera, turned away, had not seen, its end
+        0.4 m from the face's voxel centres, and the vehicle hit it at 0.45 m/s)."""
+        grid = self.map.grid
+        radius = self.config.trajectory.collision_radius_m
+        h = grid.voxel_size_m
+        if self._near_offsets is None:
+            n = math.ceil(radius / h + 1.0)
+            o = np.arange(-n, n + 1)
+            offs = np.stack(np.meshgrid(o, o, o, indexing="ij"), axis=-1).reshape(-1, 3)
+            # Centres within the radius of any point of the voxel: |o| h <= radius + h √3 / 2.
+            self._near_offsets = offs[np.linalg.norm(offs * h, axis=1)
+                                      <= radius + 0.5 * math.sqrt(3.0) * h]
+        # The voxels within reach of any sample's voxel (consecutive samples share voxels),
+        # then the distances from every sample to the unexplored ones among them.
+        own = np.unique(ijk, axis=0)
+        cells = (own[:, None, :] + self._near_offsets[None, :, :]).reshape(-1, 3)
+        shape = np.asarray(grid.shape)
+        cells = cells[np.all((cells >= 0) & (cells < shape), axis=1)]
+        state = self._snapshot.state
+        unseen = ((state[cells[:, 0], cells[:, 1], cells[:, 2]] == UNEXPLORED)
+                  & ~self._out_of_band[cells[:, 2]])
+        found = np.unique(cells[unseen], axis=0)
+        centres = grid.origin + (found + 0.5) * h
+        if len(found):
+            dist = np.linalg.norm(centres[None, :, :] - points[:, None, :], axis=2)
+            nearest = dist.min(axis=1)
+        else:
+            dist, nearest = np.empty((len(points), 0)), np.full(len(points), np.inf)
+        ref = self._near_ref
+        if ref is None or ref[0] is not self.goal_enu_m:
+            # Set once a goal, where its first path starts: a threshold taken afresh at each
+            # progress (or each replanned path) would let the vehicle, held at the limit, edge
+            # in and lower it tick by tick. Never below the planner's clearance.
+            start = nearest[0] - 0.5 * h
+            ref = (self.goal_enu_m, radius if nearest[0] >= radius
+                   else max(start, self.config.planning.clearance_m))
+            self._near_ref = ref
+        hits = np.flatnonzero(nearest < ref[1])
+        if hits.size == 0:
+            return None
+        k = int(hits[0])
+        return k, centres[int(np.argmin(dist[k]))].copy()
 
     def _clear_path(self) -> None:
         self._stalled_since = None
@@ -994,7 +1066,7 @@ class Guidance:
             f = self._follower
             s_clock = f.progress_at(t)
             f.hold_at(t, f.path.project(pos, min(f.last_progress_m, s_clock) - 1.0, s_clock))
-        limit = self._unseen_limit(t) if self.params.stop_short_of_unseen else None
+        limit = self._unseen_limit(t, pos) if self.params.stop_short_of_unseen else None
         if self.params.stop_short_of_unseen:
             blind = self._blind_limit(t, state)
             if blind is not None:

@@ -971,6 +971,16 @@ class GuidanceParams:
     turned away from the direction of flight, or an occluded corner, can no longer bring an
     obstacle into view too late to stop (measured: the reckless preset on generated world 18
     at 1.6 m/s). Default true."""
+    stop_short_of_unseen_beside: bool = True
+    """With ``stop_short_of_unseen``, the horizon also ends short of where the path comes
+    nearer than ``trajectory.collision_radius_m`` to an unexplored voxel of the flight band
+    beside it (for a goal whose first path starts nearer, nearer than that start less half a
+    voxel, and at least the planner's clearance): the planner and the MPC keep their distance
+    from occupied voxels only, and a box face the camera, turned away, had not seen was free
+    space to them (generated world 4, reckless: the path's last 0.3 m went back toward it, and
+    the vehicle hit it at 0.45 m/s). It costs the tactical preset, which flies near cover,
+    look-arounds and creeps beside cover it has not seen. False: only the path's own voxels
+    count. Default true."""
     unseen_stall_s: float = 1.0
     """A vehicle held short of unseen space (``stop_short_of_unseen``) that has stood still
     this long [s] turns on the spot (the short way toward what it waits to see, at
@@ -1004,8 +1014,8 @@ class GuidanceParams:
         check_nonnegative(f"{p}.planning_margin_m", self.planning_margin_m)
         _check_int(f"{p}.max_goal_retries", self.max_goal_retries, 1, MAX_ATTEMPTS)
         check_range(f"{p}.view_fov_fraction", self.view_fov_fraction, 0.0, 1.0, lo_open=True)
-        for flag in ("unseen_above_band_is_obstacle", "stop_short_of_unseen", "view_goals",
-                     "cover_in_band_only"):
+        for flag in ("unseen_above_band_is_obstacle", "stop_short_of_unseen",
+                     "stop_short_of_unseen_beside", "view_goals", "cover_in_band_only"):
             if not isinstance(getattr(self, flag), bool):
                 _fail(f"{p}.{flag}", f"must be true or false, got {getattr(self, flag)!r}")
 

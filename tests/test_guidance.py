@@ -533,6 +533,47 @@ def test_the_vehicle_stops_short_of_unseen_space_looks_around_then_creeps(stop: 
     assert speeds[out][xs[out] > edge].max() <= cfg.guidance.creep_speed_m_s + 0.1
 
 
+@pytest.mark.parametrize(("beside_m", "rule"), [(0.4, True), (0.8, True), (0.4, False)])
+def test_the_vehicle_stops_short_of_unseen_space_beside_the_path(beside_m: float,
+                                                                 rule: bool) -> None:
+    # Everything seen free but a block of unseen voxels in the flight band, its nearest voxel
+    # centres beside_m to the side of a straight path east (the path's own voxels all seen):
+    # 0.4 m, nearer than the collision radius, and the vehicle stops short of it (where the
+    # path comes within the radius of those centres), looks around and creeps past; 0.8 m,
+    # or with the rule off, and it flies past at speed. (The planner and the MPC see only
+    # occupied voxels: an unseen face there is free space to them.)
+    cfg = _tactical(stop_short_of_unseen_beside=rule)
+    g = Guidance(cfg, BOUNDS, HOME, goal_source=_FixedGoals([np.array([5.5, 1.5, 1.2])]))
+    _see_free(g, x_max=6.0)
+    ijk = np.argwhere(np.ones(g.map.shape, dtype=bool))
+    c = g.map.grid.center_of(ijk)
+    h = g.map.grid.voxel_size_m
+    near_y = HOME[1] + beside_m
+    block = ((np.abs(c[:, 0] - 3.2) < h) & (c[:, 1] > near_y - 0.5 * h)
+             & (c[:, 1] < near_y + 2.5 * h) & (np.abs(c[:, 2] - HOME[2]) < 2.5 * h))
+    g.map.set_state(ijk[block], 0)
+    assert abs(c[block][:, 1].min() - near_y) < 1e-6
+    t = _fly_to_explore(g)
+    t, trace = _fly(g, t, t + 40.0)
+    _times, xs, speeds, yaw_rates = (np.array(v) for v in zip(*trace, strict=True))
+    radius = cfg.trajectory.collision_radius_m
+    if beside_m > radius or not rule:
+        assert g.counters.look_arounds == 0 and g.counters.creeps == 0
+        assert speeds[(xs > 2.6) & (xs < 3.8)].max() > 0.6
+        return
+    stop_x = c[block][:, 0].min() - math.sqrt(radius ** 2 - beside_m ** 2)
+    # (Nothing is ever seen here: it stops, looks and creeps again on the way back.)
+    assert g.counters.unseen_holds > 0 and g.counters.look_arounds >= 1
+    assert g.counters.creeps >= 1
+    turning = np.nonzero(np.abs(yaw_rates) > 0.5 * cfg.guidance.scan_yaw_rate_rad_s)[0]
+    assert turning.size
+    assert xs[: turning[0] + 1].max() <= stop_x + 0.5 * h + 0.05  # stopped short of it
+    assert xs.max() > 3.8  # then crept past
+    out = np.arange(len(xs)) < int(np.argmax(xs))  # (on the way out)
+    passing = out & (xs > stop_x + 0.1) & (xs < 3.4)
+    assert passing.any() and speeds[passing].max() <= cfg.guidance.creep_speed_m_s + 0.1
+
+
 def test_the_space_the_vehicle_occupies_is_marked_free() -> None:
     # A vehicle resumed in the air in unseen space is not boxed in by the space it occupies:
     # its footprint (the voxels within its radius) becomes FREE, and nothing else does; O
