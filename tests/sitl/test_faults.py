@@ -110,16 +110,26 @@ async def quiet(relay: MavlinkFaultRelay, *sinks: Endpoint, settle: float = 0.3)
         await asyncio.sleep(settle)
 
 
-async def pump(src: Endpoint, dest: tuple[str, int], indices: range, batch: int = 20
-               ) -> dict[int, float]:
+async def read_up_to(relay: MavlinkFaultRelay, count: int) -> None:
+    """Wait until the relay has read ``count`` datagrams from the SITL side."""
+    await until(lambda: relay.counters()["forward"]["received"] >= count)
+
+
+async def pump(src: Endpoint, dest: tuple[str, int], indices: range, batch: int = 20,
+               relay: MavlinkFaultRelay | None = None, window: int = 64) -> dict[int, float]:
     """Send ``payload(i)`` for each index, paced so that no socket buffer overflows; returns
-    the send times."""
+    the send times. With ``relay``, after each batch wait until the relay has read all but
+    ``window`` of the datagrams sent (flow control: on a busy machine a fixed pace let
+    loopback UDP drop a fifth of the stream in a full socket buffer before the relay read
+    it, and the rates, counted against all that was sent, fell outside their bounds)."""
     sent = {}
     for k, i in enumerate(indices):
         sent[i] = time.monotonic()
         src.send(payload(i), dest)
         if k % batch == batch - 1:
             await asyncio.sleep(0.002)
+            if relay is not None:
+                await read_up_to(relay, k + 1 - window)
     return sent
 
 
@@ -189,7 +199,7 @@ def test_clean_relay_delivers_everything_in_order_both_ways() -> None:
         relay, sitl, daemon = await relay_between(RelayFaults())
         daemon.echo = True
         try:
-            await pump(sitl, relay.listen_address, range(300))
+            await pump(sitl, relay.listen_address, range(300), relay=relay)
             await quiet(relay, sitl, daemon)
             assert [ORIGINALS[d] for _, d, _ in daemon.received] == list(range(300))
             assert [ORIGINALS[d] for _, d, _ in sitl.received] == list(range(300))
@@ -210,7 +220,7 @@ def test_drop_rate(rate: float) -> None:
     async def scenario() -> None:
         relay, sitl, daemon = await relay_between(RelayFaults.both(seed=11, drop=rate))
         try:
-            await pump(sitl, relay.listen_address, range(N))
+            await pump(sitl, relay.listen_address, range(N), relay=relay)
             await quiet(relay, daemon)
             c = relay.counters()["forward"]
             assert c["received"] == N
@@ -227,7 +237,7 @@ def test_corrupt_rate_and_every_corrupted_datagram_differs() -> None:
     async def scenario() -> None:
         relay, sitl, daemon = await relay_between(RelayFaults.both(seed=5, corrupt=0.3))
         try:
-            await pump(sitl, relay.listen_address, range(N))
+            await pump(sitl, relay.listen_address, range(N), relay=relay)
             await quiet(relay, daemon)
             c = relay.counters()["forward"]
             bad = [d for _, d, _ in daemon.received if d not in ORIGINALS]
@@ -244,7 +254,7 @@ def test_duplicate_rate() -> None:
     async def scenario() -> None:
         relay, sitl, daemon = await relay_between(RelayFaults.both(seed=3, duplicate=0.25))
         try:
-            await pump(sitl, relay.listen_address, range(N))
+            await pump(sitl, relay.listen_address, range(N), relay=relay)
             await quiet(relay, daemon)
             c = relay.counters()["forward"]
             seen = Counter(ORIGINALS[d] for _, d, _ in daemon.received)
@@ -261,7 +271,7 @@ def test_reorder_rate() -> None:
     async def scenario() -> None:
         relay, sitl, daemon = await relay_between(RelayFaults.both(seed=8, reorder=0.2))
         try:
-            await pump(sitl, relay.listen_address, range(N))
+            await pump(sitl, relay.listen_address, range(N), relay=relay)
             await quiet(relay, daemon)
             c = relay.counters()["forward"]
             got = [ORIGINALS[d] for _, d, _ in daemon.received]
@@ -334,7 +344,7 @@ def test_same_seed_same_faults_and_new_seed_other_faults() -> None:
     async def once(f: RelayFaults) -> list[bytes]:
         relay, sitl, daemon = await relay_between(f)
         try:
-            await pump(sitl, relay.listen_address, range(500))
+            await pump(sitl, relay.listen_address, range(500), relay=relay)
             await quiet(relay, daemon)
             return [d for _, d, _ in daemon.received]
         finally:
