@@ -259,9 +259,12 @@ class Guidance:
         self._looked_at: np.ndarray | None = None  # where the last look-around was
         self._creep: tuple[float, float] | None = None  # (t0, limit at t0): last resort
         self._unseen_point: np.ndarray | None = None  # the first unseen point on the path
-        self._near_offsets: np.ndarray | None = None  # voxel offsets of _unseen_nearby
         self._near_ref: tuple[object, float] | None = None  # (its goal, threshold)
-        self._footprint = self._footprint_offsets()
+        h = self.map.grid.voxel_size_m
+        self._footprint = self._ball_offsets(config.planning.vehicle_radius_m)
+        # Voxels whose centres lie within the collision radius of any point of a voxel.
+        self._near_offsets = self._ball_offsets(config.trajectory.collision_radius_m
+                                                + 0.5 * math.sqrt(3.0) * h)
         self._clear_footprint_at_next_step = False
         self._hold_pos: np.ndarray | None = None
         self._brake: Braking | None = None
@@ -873,11 +876,10 @@ class Guidance:
         stop_m = tp.max_speed_m_s ** 2 / (2.0 * tp.path_accel_m_s2)
         return limit >= min(self._follower.progress_at(t_held) + stop_m, self.path.length_m)
 
-    def _footprint_offsets(self) -> np.ndarray:
-        """Voxel offsets (K, 3) whose centres lie within the vehicle's radius
-        (``planning.vehicle_radius_m``) of a voxel centre."""
+    def _ball_offsets(self, r: float) -> np.ndarray:
+        """Voxel offsets (K, 3) whose centres lie within ``r`` [m] of a voxel centre (with the
+        vehicle's radius, ``planning.vehicle_radius_m``: its footprint)."""
         h = self.map.grid.voxel_size_m
-        r = self.config.planning.vehicle_radius_m
         n = math.ceil(r / h)
         o = np.arange(-n, n + 1)
         ijk = np.stack(np.meshgrid(o, o, o, indexing="ij"), axis=-1).reshape(-1, 3)
@@ -960,13 +962,6 @@ class Guidance:
         grid = self.map.grid
         radius = self.config.trajectory.collision_radius_m
         h = grid.voxel_size_m
-        if self._near_offsets is None:
-            n = math.ceil(radius / h + 1.0)
-            o = np.arange(-n, n + 1)
-            offs = np.stack(np.meshgrid(o, o, o, indexing="ij"), axis=-1).reshape(-1, 3)
-            # Centres within the radius of any point of the voxel: |o| h <= radius + h √3 / 2.
-            self._near_offsets = offs[np.linalg.norm(offs * h, axis=1)
-                                      <= radius + 0.5 * math.sqrt(3.0) * h]
         # The voxels within reach of any sample's voxel (consecutive samples share voxels),
         # then the distances from every sample to the unexplored ones among them.
         own = np.unique(ijk, axis=0)

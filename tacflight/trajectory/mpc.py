@@ -1384,9 +1384,7 @@ class PathFollower:
                                 max_iter=max_iter)
         except MpcInfeasible:
             return None
-        clock = self.mpc.clock_for(self.path)
-        self.held_s += float(clock.time_at(s_m)) - float(clock.time_at(here))
-        self._last_s = here
+        self.hold_at(t_s, here)
         self.n_reanchored += 1
         return sol
 
