@@ -34,6 +34,7 @@ PAPER_TABLE: dict[str, dict[str, float]] = {
 _ROWS = (
     ("Avg. dist. from O [m]", "mean_obstacle_distance_m", "{:.2f}"),
     ("Std. dist. from O [m]", "std_obstacle_distance_m", "{:.2f}"),
+    ("Avg. dist. from O of the free space [m]", "free_space_obstacle_distance_m", "{:.2f}"),
     ("Dist. traveled [m]", "distance_m", "{:.2f}"),
     ("Time [s]", "mission_time_s", "{:.2f}"),
     ("Expl. rate [voxels/s]", "exploration_rate_voxels_per_s", "{:.2f}"),

@@ -10,6 +10,12 @@
   shelter-seeking), over the track samples from take-off to coverage. The track must be
   sampled at fixed time steps (the mission records it so), so these are time averages.
 * ``min_clearance_m``: the least such distance over the whole track (take-off to touchdown).
+* ``free_space_obstacle_distance_m`` (:func:`free_space_distance_m`): the same distance
+  averaged over the world's free space at flight height, what a vehicle that spent equal time
+  everywhere it can fly at that height would score. A property of the world, not of a flight:
+  it tells how far from O a mission there can keep on average (the bundled worlds at 1.2 m,
+  with the planner's clearance of 0.4 m: office 0.92 m, hall 1.48 m, warehouse 1.31 m; no
+  flight in them comes near the paper's 3.92 m, whose world must have been far more open).
 * ``exploration_rate_*``: the explored observable voxels (volume) per second of mission time.
 * ``heading_reversals``: reversals of the horizontal direction of travel (> 135° over 1 m
   windows) from take-off to coverage.
@@ -46,6 +52,26 @@ def without_floor(world: World) -> World:
     """A copy of ``world`` whose floor is moved far down (distances ignore the floor)."""
     lo = world.bounds_min_m
     return dataclasses.replace(world, bounds_min_m=(lo[0], lo[1], lo[2] - _FLOOR_DROP_M))
+
+
+def free_space_distance_m(world: World, height_m: float, spacing_m: float,
+                          clearance_m: float) -> float:
+    """The mean distance [m] from the solids other than the floor (as
+    ``mean_obstacle_distance_m``) over the points of a horizontal grid at ``height_m`` [m]
+    (cell centres every ``spacing_m`` [m] from the bounds' corner) that lie at least
+    ``clearance_m`` [m] from every solid, the floor included: the free space a vehicle can
+    fly through at that height. NaN if there is none."""
+    if not spacing_m > 0.0:
+        raise ValueError(f"spacing_m must be > 0, got {spacing_m!r}")
+    lo, hi = world.bounds_min_m, world.bounds_max_m
+    xs = lo[0] + (np.arange(math.floor((hi[0] - lo[0]) / spacing_m)) + 0.5) * spacing_m
+    ys = lo[1] + (np.arange(math.floor((hi[1] - lo[1]) / spacing_m)) + 0.5) * spacing_m
+    gx, gy = np.meshgrid(xs, ys, indexing="ij")
+    points = np.stack([gx.ravel(), gy.ravel(), np.full(gx.size, float(height_m))], axis=-1)
+    free = world.obstacle_distance(points) >= clearance_m
+    if not free.any():
+        return math.nan
+    return float(without_floor(world).obstacle_distance(points[free]).mean())
 
 
 def path_length_m(positions_enu_m: np.ndarray) -> float:

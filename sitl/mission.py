@@ -29,7 +29,7 @@ from typing import Any
 import numpy as np
 
 from sitl.camera import DepthCamera
-from sitl.metrics import Track, mission_metrics
+from sitl.metrics import Track, free_space_distance_m, mission_metrics
 from sitl.quadrotor import Quadrotor, QuadrotorSimParams
 from sitl.tracker import SetpointTracker, TrajectorySetpoint
 from sitl.world import World
@@ -197,6 +197,9 @@ def run_mission(
         world, track, explored_observable=explored_final, observable=n_observable,
         voxel_size_m=voxel, t_takeoff_s=ev.get("takeoff", 0.0), t_covered_s=ev.get("covered"),
         t_end_s=t_end))
+    figures["free_space_obstacle_distance_m"] = free_space_distance_m(
+        world, float(home[2]), voxel,
+        config.planning.clearance_m + config.guidance.planning_margin_m)
     # Coverage of the map the mission hands over (at touchdown), and at the end of exploration
     # (the paper's mission time); the rates are of the latter.
     figures["coverage_at_mission_end"] = explored_at_cov / max(1, n_observable)

@@ -2,10 +2,18 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 
-from sitl.metrics import Track, heading_reversals, mission_metrics, path_length_m
+from sitl.metrics import (
+    Track,
+    free_space_distance_m,
+    heading_reversals,
+    mission_metrics,
+    path_length_m,
+)
 from sitl.world import World
 
 
@@ -47,3 +55,25 @@ def test_heading_reversals_and_length() -> None:
     assert heading_reversals(track) == 2
     assert path_length_m(track) == pytest.approx(15.0)
     assert heading_reversals(track[:3]) == 0
+
+
+def test_free_space_distance_is_the_mean_over_the_flyable_points_at_that_height() -> None:
+    world = _box_world()  # 10 x 4 x 3 m, no boxes
+    got = free_space_distance_m(world, 1.2, 0.2, 0.3)
+    # By hand: cell centres 0.1 .. 9.9 (x) and 0.1 .. 3.9 (y); a point's distance to the
+    # nearest solid but the floor is that to the nearest wall or to the ceiling (1.8 m above);
+    # the points nearer than 0.3 m to a wall (or the floor, 1.2 m below) are left out.
+    x, y = np.meshgrid(0.1 + 0.2 * np.arange(50), 0.1 + 0.2 * np.arange(20), indexing="ij")
+    wall = np.minimum.reduce([x, 10.0 - x, y, 4.0 - y])
+    d = np.minimum(wall, 1.8)[wall >= 0.3]
+    assert got == pytest.approx(d.mean())
+    assert got < 1.8
+    # A box in the middle: the points inside it are not free, those around it nearer to O.
+    boxed = World.from_table({"name": "boxed", "bounds_min": [0.0, 0.0, 0.0],
+                              "bounds_max": [10.0, 4.0, 3.0], "start": [1.0, 2.0, 1.2],
+                              "start_yaw_deg": 0.0,
+                              "boxes": [{"min": [4.0, 1.0, 0.0], "max": [6.0, 3.0, 3.0]}]})
+    assert free_space_distance_m(boxed, 1.2, 0.2, 0.3) < got
+    assert math.isnan(free_space_distance_m(world, 1.2, 0.2, 5.0))  # nowhere 5 m from a wall
+    with pytest.raises(ValueError, match="spacing_m"):
+        free_space_distance_m(world, 1.2, 0.0, 0.3)
