@@ -26,6 +26,7 @@ Everything is vectorized over samples (N,). :func:`check_limits` checks T_min <=
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
@@ -124,6 +125,30 @@ def _dot(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.einsum("ij,ij->i", a, b)
 
 
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Row-wise a × b of (N, 3) arrays: the products and differences of ``np.cross``, bit for
+    bit, without its axis handling (which costs more than the arithmetic at these sizes)."""
+    a0, a1, a2 = a[:, 0], a[:, 1], a[:, 2]
+    b0, b1, b2 = b[:, 0], b[:, 1], b[:, 2]
+    return np.stack([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0], axis=1)
+
+
+@functools.lru_cache(maxsize=16)
+def _mixer_t(vehicle: VehicleParams) -> np.ndarray:
+    """M_T,uᵀ (a read-only view), computed once a vehicle."""
+    out = mixer_matrix(vehicle)
+    out.setflags(write=False)
+    return out.T
+
+
+@functools.lru_cache(maxsize=16)
+def _inertia_t(vehicle: VehicleParams) -> np.ndarray:
+    """Iᵀ (a read-only view), computed once a vehicle."""
+    out = inertia_matrix(vehicle)
+    out.setflags(write=False)
+    return out.T
+
+
 def recover(
     acc_m_s2: np.ndarray,
     jerk_m_s3: np.ndarray,
@@ -154,9 +179,9 @@ def recover(
     n = np.linalg.norm(a, axis=1)
     z_b = a / n[:, None]
     y_c = np.stack([-np.sin(psi), np.cos(psi), np.zeros_like(psi)], axis=1)
-    x_b = np.cross(y_c, z_b)
+    x_b = _cross(y_c, z_b)
     x_b /= np.linalg.norm(x_b, axis=1)[:, None]
-    y_b = np.cross(z_b, x_b)
+    y_b = _cross(z_b, x_b)
     rot = np.stack([x_b, y_b, z_b], axis=2)  # columns x_b, y_b, z_b
 
     phi = np.arctan2(rot[:, 2, 1], rot[:, 2, 2])
@@ -183,11 +208,11 @@ def recover(
 
     omega = np.stack([wx, wy, wz], axis=1)
     omega_d = np.stack([wx_d, wy_d, wz_d], axis=1)
-    inertia = inertia_matrix(vehicle)
-    moments = omega_d @ inertia.T + np.cross(omega, omega @ inertia.T)
+    inertia_t = _inertia_t(vehicle)
+    moments = omega_d @ inertia_t + _cross(omega, omega @ inertia_t)
     u1 = m * n
     inputs = np.hstack([u1[:, None], moments])
-    rotors = inputs @ mixer_matrix(vehicle).T
+    rotors = inputs @ _mixer_t(vehicle)
     return FlatInputs(
         thrust_n=u1,
         thrust_rate_n_s=m * n_d,
