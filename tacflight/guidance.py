@@ -503,15 +503,15 @@ class Guidance:
         clearance) but not in O (a start there may plan out)."""
         d = np.asarray(distance_m, dtype=float)
         margin = self.params.planning_margin_m
+        # In place, whole-grid passes (no gathers): this runs at every replan.
         if margin > 0:
-            out = np.maximum(d - margin, 1e-3)
-            out[d == 0.0] = 0.0  # O stays O
+            out = np.subtract(d, margin)
+            np.maximum(out, 1e-3, out=out)
+            np.copyto(out, 0.0, where=d == 0.0)  # O stays O
         else:
             out = np.array(d)
-        band = self._out_of_band
-        out[:, :, band] = np.minimum(out[:, :, band], 1e-3)
-        zone = self._unseen_zone
-        out[zone] = np.minimum(out[zone], 1e-3)
+        np.minimum(out, 1e-3, out=out, where=self._out_of_band[None, None, :])
+        np.minimum(out, 1e-3, out=out, where=self._unseen_zone)
         return out
 
     def _unseen_geometry(self) -> tuple[np.ndarray, np.ndarray]:
@@ -964,14 +964,15 @@ class Guidance:
         h = grid.voxel_size_m
         # The voxels within reach of any sample's voxel (consecutive samples share voxels),
         # then the distances from every sample to the unexplored ones among them.
-        own = np.unique(ijk, axis=0)
+        # (Unique voxels by flat index: the same lexicographic order as np.unique(axis=0).)
+        own = _unique_voxels(ijk, grid.shape)
         cells = (own[:, None, :] + self._near_offsets[None, :, :]).reshape(-1, 3)
         shape = np.asarray(grid.shape)
         cells = cells[np.all((cells >= 0) & (cells < shape), axis=1)]
         state = self._snapshot.state
         unseen = ((state[cells[:, 0], cells[:, 1], cells[:, 2]] == UNEXPLORED)
                   & ~self._out_of_band[cells[:, 2]])
-        found = np.unique(cells[unseen], axis=0)
+        found = _unique_voxels(cells[unseen], grid.shape)
         centres = grid.origin + (found + 0.5) * h
         if len(found):
             dist = np.linalg.norm(centres[None, :, :] - points[:, None, :], axis=2)
@@ -1279,6 +1280,13 @@ class _SeenObstacles:
 
     def obstacle_distance(self, points_m: np.ndarray) -> np.ndarray:
         return self._map.obstacle_distance(points_m)
+
+
+def _unique_voxels(ijk: np.ndarray, shape: tuple[int, int, int]) -> np.ndarray:
+    """The distinct voxels (M, 3) of in-grid indices ``ijk`` (K, 3), in lexicographic order
+    (as ``np.unique(ijk, axis=0)``, through the flat indices, which is much cheaper)."""
+    flat = np.unique((ijk[:, 0] * shape[1] + ijk[:, 1]) * shape[2] + ijk[:, 2])
+    return np.stack(np.unravel_index(flat, shape), axis=-1).astype(ijk.dtype, copy=False)
 
 
 def _direction_of(state: VehicleState) -> np.ndarray:
