@@ -216,6 +216,7 @@ class Guidance:
                              | (zc > self.home_enu_m[2] + self.params.flight_ceiling_above_home_m))
         self._unseen_layers, self._unseen_ball = self._unseen_geometry()
         self._unseen_zone = np.zeros(self.map.shape, dtype=bool)
+        self._unseen_counted: np.ndarray | None = None  # what the zone was grown from
         self._unseen_version = -1
         self._update_unseen_zone()
         self.cover: CoverField | None = None
@@ -545,13 +546,19 @@ class Guidance:
         # Only band layers within r of a counted layer can be in the zone.
         k0 = max(int(in_band[0]), int(counted[0]) - r)
         k1 = min(int(in_band[-1]) + 1, int(counted[-1]) + 1 + r)
-        zone = np.zeros(self.map.shape, dtype=bool)
         if k1 > k0:
             a, b = max(k0 - r, 0), min(k1 + r, self.map.shape[2])
             unseen = (self.map.state[:, :, a:b] == UNEXPLORED) & self._unseen_layers[a:b]
-            if unseen.any():
-                grown = ndimage.binary_dilation(unseen, structure=self._unseen_ball)
-                zone[:, :, k0:k1] = grown[:, :, k0 - a:k1 - a]
+            # The counted voxels seldom change from one map version to the next (they lie
+            # above the band): then the zone has not changed either.
+            last = self._unseen_counted
+            if last is not None and np.array_equal(last, unseen):
+                return np.zeros(0, dtype=np.int64)
+            self._unseen_counted = unseen
+        zone = np.zeros(self.map.shape, dtype=bool)
+        if k1 > k0 and unseen.any():
+            grown = ndimage.binary_dilation(unseen, structure=self._unseen_ball)
+            zone[:, :, k0:k1] = grown[:, :, k0 - a:k1 - a]
         changed = np.flatnonzero(zone != self._unseen_zone)
         self._unseen_zone = zone
         return changed
