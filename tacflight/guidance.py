@@ -536,32 +536,57 @@ class Guidance:
     def _update_unseen_zone(self) -> np.ndarray:
         """Bring the zone of flight-band voxels nearer than the planner's clearance to a
         counted unseen voxel up to the map; return the flat indices of the voxels that entered
-        or left it."""
+        or left it.
+
+        Incremental and exact: the zone is the counted voxels dilated by the clearance ball
+        (radius r voxels), so it can change only within r of a counted voxel that changed,
+        and there it depends only on the counted voxels within r again; that box alone is
+        dilated anew (the camera maps the space above the band a little at a time)."""
         self._unseen_version = self.map.version
+        empty = np.zeros(0, dtype=np.int64)
         counted = np.nonzero(self._unseen_layers)[0]
         in_band = np.nonzero(~self._out_of_band)[0]
         if counted.size == 0 or in_band.size == 0:
-            return np.zeros(0, dtype=np.int64)
+            return empty
         r = self._unseen_ball.shape[2] // 2
         # Only band layers within r of a counted layer can be in the zone.
         k0 = max(int(in_band[0]), int(counted[0]) - r)
         k1 = min(int(in_band[-1]) + 1, int(counted[-1]) + 1 + r)
-        if k1 > k0:
-            a, b = max(k0 - r, 0), min(k1 + r, self.map.shape[2])
-            unseen = (self.map.state[:, :, a:b] == UNEXPLORED) & self._unseen_layers[a:b]
-            # The counted voxels seldom change from one map version to the next (they lie
-            # above the band): then the zone has not changed either.
-            last = self._unseen_counted
-            if last is not None and np.array_equal(last, unseen):
-                return np.zeros(0, dtype=np.int64)
-            self._unseen_counted = unseen
-        zone = np.zeros(self.map.shape, dtype=bool)
-        if k1 > k0 and unseen.any():
-            grown = ndimage.binary_dilation(unseen, structure=self._unseen_ball)
-            zone[:, :, k0:k1] = grown[:, :, k0 - a:k1 - a]
-        changed = np.flatnonzero(zone != self._unseen_zone)
-        self._unseen_zone = zone
-        return changed
+        if k1 <= k0:
+            return empty  # the zone stays empty
+        a, b = max(k0 - r, 0), min(k1 + r, self.map.shape[2])
+        unseen = (self.map.state[:, :, a:b] == UNEXPLORED) & self._unseen_layers[a:b]
+        last, self._unseen_counted = self._unseen_counted, unseen
+        shape = np.asarray(unseen.shape, dtype=np.int64)
+        if last is None:
+            lo, hi = np.zeros(3, dtype=np.int64), shape.copy()
+        else:
+            moved = last != unseen
+            if not moved.any():
+                return empty
+            ijk = np.argwhere(moved)
+            lo, hi = ijk.min(axis=0), ijk.max(axis=0) + 1
+        # The zone voxels that may change (slab coordinates, within the zone's layers) ...
+        z_lo, z_hi = np.maximum(lo - r, 0), np.minimum(hi + r, shape)
+        z_lo[2], z_hi[2] = max(int(z_lo[2]), k0 - a), min(int(z_hi[2]), k1 - a)
+        if z_hi[2] <= z_lo[2]:
+            return empty
+        # ... and the counted voxels they depend on.
+        s_lo, s_hi = np.maximum(z_lo - r, 0), np.minimum(z_hi + r, shape)
+        src = unseen[s_lo[0]:s_hi[0], s_lo[1]:s_hi[1], s_lo[2]:s_hi[2]]
+        if src.any():
+            o_lo, o_hi = z_lo - s_lo, z_hi - s_lo
+            grown = ndimage.binary_dilation(src, structure=self._unseen_ball)[
+                o_lo[0]:o_hi[0], o_lo[1]:o_hi[1], o_lo[2]:o_hi[2]]
+        else:
+            grown = np.zeros(tuple((z_hi - z_lo).tolist()), dtype=bool)
+        box = self._unseen_zone[z_lo[0]:z_hi[0], z_lo[1]:z_hi[1], a + z_lo[2]:a + z_hi[2]]
+        flips = np.argwhere(grown != box)
+        if flips.size == 0:
+            return empty
+        box[...] = grown
+        flips += np.array([z_lo[0], z_lo[1], a + z_lo[2]])
+        return self.map.grid.flat(flips)
 
     def _replan(self, t: float, state: VehicleState) -> None:
         with self.times.stage("replan"):

@@ -737,3 +737,41 @@ def test_the_turn_at_a_viewpoint_starts_only_once_the_vehicle_is_at_rest() -> No
     assert speed_at_turn is not None and g.counters.view_turns == 1
     assert speed_at_turn < LOOK_START_SPEED_M_S
     assert gap < 0.5
+
+
+def test_the_unseen_zone_kept_incrementally_is_the_dilation_of_the_unseen_space() -> None:
+    # The zone the planner keeps its clearance from (unseen voxels above the band, dilated by
+    # the clearance ball, in the band) is brought up to date box by box: after random map
+    # changes it is what a dilation of the whole grid gives, and the reported changes are
+    # exactly the voxels that entered or left it.
+    from scipy import ndimage
+
+    g = Guidance(_tactical(), BOUNDS, HOME)
+    rng = np.random.default_rng(3)
+
+    def full() -> np.ndarray:
+        unseen = (g.map.state == 0) & g._unseen_layers[None, None, :]
+        grown = ndimage.binary_dilation(unseen, structure=g._unseen_ball)
+        return grown & ~g._out_of_band[None, None, :]
+
+    assert np.array_equal(g._unseen_zone, full()) and g._unseen_zone.any()
+    every = np.argwhere(np.ones(g.map.shape, dtype=bool))
+    g.map.set_state(every[g._unseen_layers[every[:, 2]]], 1)  # all above the band seen
+    before = g._unseen_zone.copy()
+    changed = g._update_unseen_zone()
+    assert not g._unseen_zone.any()
+    assert np.array_equal(np.sort(changed), np.flatnonzero(before))
+    shape = np.asarray(g.map.shape)
+    n_changed = 0
+    for _ in range(40):
+        centre = rng.integers(0, shape)
+        ijk = np.clip(centre + rng.integers(-3, 4, size=(int(rng.integers(1, 30)), 3)), 0,
+                      shape - 1)
+        g.map.set_state(ijk, int(rng.choice([0, 0, 1, 2])))
+        before = g._unseen_zone.copy()
+        changed = g._update_unseen_zone()
+        expected = full()
+        assert np.array_equal(g._unseen_zone, expected)
+        assert np.array_equal(np.sort(changed), np.flatnonzero(expected != before))
+        n_changed += changed.size
+    assert n_changed > 0
