@@ -25,6 +25,16 @@ entered O, R those that left, P the voxels whose nearest O voxel is in R):
   The box is grown until that holds for every voxel of P.
 
 When the box would cover most of the grid, a full recompute is done instead.
+
+A field may be *capped* (``cap_m``): it then keeps only the distances up to the cap, and holds
++inf (nearest -1) where the nearest obstacle is farther, as where O is empty. Readers that only
+tell distances apart up to some reach (the planner's weights, the MPC's distance bands) see
+the same values from a field capped at that reach, and the boxes of its updates shrink to the
+changes plus the cap. The proofs above carry over with D_old replaced by min(D_old, cap): it is
+1-Lipschitz as well, and "beyond the cap" is monotone (min(a, b) is beyond it only when both
+are), so a voxel outside the box stays where it was, inside the box the minimum is exact, and
+an orphan is certified when its box distance is exact or both it and the distance to the
+outside of the box lie beyond the cap.
 """
 
 from __future__ import annotations
@@ -51,14 +61,18 @@ class DistanceField:
     """The distance field of O over a grid of ``shape`` (nx, ny, nz) voxels of edge
     ``voxel_size_m`` [m]. Starts with O empty (every distance +inf, nearest -1).
     ``full_fraction``: an update whose box would exceed this fraction of the grid recomputes
-    the whole field instead (in (0, 1]; 1: never, except from an empty O)."""
+    the whole field instead (in (0, 1]; 1: never, except from an empty O). ``cap_m``: keep
+    distances up to this [m] only, +inf beyond (module docstring; > 0, default +inf: all)."""
 
     def __init__(self, shape: tuple[int, int, int], voxel_size_m: float,
-                 full_fraction: float = FULL_FRACTION) -> None:
+                 full_fraction: float = FULL_FRACTION, cap_m: float = math.inf) -> None:
         if not 0.0 < full_fraction <= 1.0:
             raise ValueError(f"full_fraction must lie in (0, 1], got {full_fraction!r}")
         if not voxel_size_m > 0.0:
             raise ValueError(f"voxel_size_m must be > 0, got {voxel_size_m!r}")
+        if not cap_m > 0.0:
+            raise ValueError(f"cap_m must be > 0, got {cap_m!r}")
+        self.cap_m = float(cap_m)
         self.shape = (int(shape[0]), int(shape[1]), int(shape[2]))
         self.h = float(voxel_size_m)
         self.full_fraction = float(full_fraction)
@@ -81,13 +95,14 @@ class DistanceField:
 
     @property
     def distance(self) -> np.ndarray:
-        """d2(r̂_p, O) (nx, ny, nz) [m]; 0 in O, +inf everywhere when O is empty. Read-only."""
+        """d2(r̂_p, O) (nx, ny, nz) [m]; 0 in O, +inf everywhere when O is empty, and beyond
+        :attr:`cap_m`. Read-only."""
         return self._distance
 
     @property
     def nearest_flat(self) -> np.ndarray:
         """Flat (C-order) index (nx, ny, nz) int32 of each voxel's nearest O voxel; -1 when O is
-        empty. Read-only."""
+        empty, and beyond :attr:`cap_m`. Read-only."""
         return self._nearest
 
     # ---------------------------------------------------------------------------------------
@@ -142,7 +157,10 @@ class DistanceField:
         if removed.size:
             mark = np.zeros(self.n_voxels, dtype=bool)
             mark[removed] = True
-            orphans = mark[self._nearest]  # (nx, ny, nz): nearest obstacle was removed
+            # (nx, ny, nz): the nearest obstacle was removed (-1, beyond the cap: none).
+            orphans = mark[self._nearest]
+            if self.cap_m < math.inf:
+                orphans &= self._nearest >= 0
             p_lo, p_hi = _bbox(orphans)
             margin = self._orphan_margin(orphans)
         while True:
@@ -185,7 +203,8 @@ class DistanceField:
     def _transform(self, occupied: np.ndarray, lo: tuple[int, ...],
                    hi: tuple[int, ...]) -> tuple[np.ndarray, np.ndarray]:
         """Distances (box shape) [m] and global flat nearest indices (int32) of the exact
-        transform of ``occupied`` (the box [lo, hi) of the grid), O outside the box ignored."""
+        transform of ``occupied`` (the box [lo, hi) of the grid), O outside the box ignored;
+        +inf and -1 beyond the cap."""
         ft = ndimage.distance_transform_edt(~occupied, sampling=self.h, return_distances=False,
                                             return_indices=True)
         ny, nz = self.shape[1], self.shape[2]
@@ -207,6 +226,10 @@ class DistanceField:
         nearest *= nz
         nearest += ft[2]
         nearest += lo[2]
+        if self.cap_m < math.inf:
+            beyond = dist > self.cap_m
+            dist[beyond] = np.inf
+            nearest[beyond] = -1
         return dist, nearest
 
     def _orphan_margin(self, orphans: np.ndarray) -> int:
@@ -224,7 +247,7 @@ class DistanceField:
         a_min = ijk.min(axis=0)
         a_max = ijk.max(axis=0)
         # First guess: the old distances around the new obstacles bound how far they reach.
-        reach = float(self._distance.reshape(-1)[added].max())
+        reach = min(float(self._distance.reshape(-1)[added].max()), self.cap_m)
         m = _MIN_GROWTH_VOXELS + math.ceil(reach / self.h)
         lo = np.maximum(a_min - m, 0)
         hi = np.minimum(a_max + 1 + m, shape)
@@ -263,7 +286,7 @@ class DistanceField:
         every grid index to bbox(A) (:meth:`_added_box`)."""
         sl = [slice(int(lo[b]), int(hi[b])) for b in range(3)]
         sl[axis] = slice(layer, layer + 1)
-        d_old = self._distance[tuple(sl)]
+        d_old = np.minimum(self._distance[tuple(sl)], self.cap_m)
         gap2 = gap_sq[0][sl[0]].reshape(-1, 1, 1) + gap_sq[1][sl[1]].reshape(1, -1, 1)
         gap2 = gap2 + gap_sq[2][sl[2]].reshape(1, 1, -1)
         gap = np.sqrt(gap2) * self.h
@@ -281,7 +304,7 @@ class DistanceField:
                 out = np.minimum(out, (ijk[:, a] - lo[a] + 1) * self.h)
             if hi[a] < self.shape[a]:
                 out = np.minimum(out, (hi[a] - ijk[:, a]) * self.h)
-        return bool(np.all(d_box <= out))
+        return bool(np.all((d_box <= out) | ((d_box > self.cap_m) & (out > self.cap_m))))
 
 
 def _bbox(mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

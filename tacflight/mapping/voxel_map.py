@@ -111,9 +111,13 @@ class VoxelMap:
 
     V is covered by a :class:`VoxelGrid` of ``params.voxel_size_m`` voxels from
     ``bounds_min_m``; the maximum corner is rounded up to whole voxels.
+    ``distance_cap_m``: the distance field of O keeps distances up to this [m] only and is
+    +inf beyond it (:class:`~tacflight.mapping.distance.DistanceField`); a reader that tells
+    distances apart only up to some reach gets the same answers from a map capped there, and
+    the field's updates cost less. Default +inf: the whole field.
     """
 
-    def __init__(self, params: MapParams) -> None:
+    def __init__(self, params: MapParams, distance_cap_m: float = math.inf) -> None:
         if params.bounds_min_m is None:
             raise ValueError("map.bounds_min_m is not set: the map needs the volume V")
         if params.bounds_max_m is None:
@@ -140,7 +144,7 @@ class VoxelMap:
         self._o_version = 0
         self._o_pending: list[np.ndarray] | None = []
         self._o_pending_size = 0
-        self._field = DistanceField(shape, self.grid.voxel_size_m)
+        self._field = DistanceField(shape, self.grid.voxel_size_m, cap_m=distance_cap_m)
         self._field_version = 0
         self._index_grid: tuple[int, np.ndarray] = (-1, _EMPTY)
 
@@ -647,22 +651,23 @@ class VoxelMap:
     def distance_grid(self) -> np.ndarray:
         """d2(r̂_p, O) (nx, ny, nz) [m]: from each voxel centre to the nearest O voxel centre.
 
-        0 in O, +inf everywhere when O is empty. Read-only; brought up to date on first use
-        after O changed (an exact Euclidean distance transform, recomputed only in the part
-        of the grid the change can reach: :mod:`tacflight.mapping.distance`).
+        0 in O, +inf everywhere when O is empty, and beyond the distance cap. Read-only;
+        brought up to date on first use after O changed (an exact Euclidean distance
+        transform, recomputed only in the part of the grid the change can reach:
+        :mod:`tacflight.mapping.distance`).
         """
         return self._distance_field().distance
 
     def nearest_obstacle_index_grid(self) -> np.ndarray:
         """Voxel index (nx, ny, nz, 3) int32 of the nearest O voxel of each voxel; -1 if O is
-        empty. Read-only."""
+        empty, or beyond the distance cap. Read-only."""
         field = self._distance_field()
         if self._index_grid[0] != self._field_version:
             flat = field.nearest_flat
-            if flat.size and int(flat.reshape(-1)[0]) < 0:
-                grid = np.full((*self.grid.shape, 3), -1, dtype=np.int32)
-            else:
-                grid = np.stack(np.unravel_index(flat, self.grid.shape), axis=-1).astype(np.int32)
+            none = flat < 0
+            grid = np.stack(np.unravel_index(np.where(none, 0, flat), self.grid.shape),
+                            axis=-1).astype(np.int32)
+            grid[none] = -1
             grid.setflags(write=False)
             self._index_grid = (self._field_version, grid)
         return self._index_grid[1]
@@ -675,7 +680,7 @@ class VoxelMap:
         """r_O of eq. (22): centre (N, 3) [m] of the O voxel nearest to each point's voxel.
 
         ``points_m``: (N, 3) ENU [m]; a point outside V uses the nearest voxel of V. NaN rows
-        when O is empty.
+        when O is empty, or its voxel is farther from O than the distance cap.
         """
         nearest = self._distance_field().nearest_flat
         ijk = self._clamped_index(points_m)
@@ -687,7 +692,8 @@ class VoxelMap:
     def obstacle_distance(self, points_m: np.ndarray) -> np.ndarray:
         """Distance (N,) [m] from each point (N, 3) to :meth:`nearest_obstacle_point`.
 
-        +inf when O is empty.
+        +inf when O is empty, or the point's voxel is farther from O than the distance cap
+        (the point itself then lies at least the cap less √3/2 voxel from O).
         """
         points = np.asarray(points_m, dtype=float).reshape(-1, 3)
         nearest = self.nearest_obstacle_point(points)

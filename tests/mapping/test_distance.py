@@ -115,6 +115,67 @@ def test_a_box_too_small_for_the_orphans_is_grown(case) -> None:
         prev = occ
 
 
+def check_capped(field: DistanceField, occupied: np.ndarray) -> None:
+    """The uncapped field's distances where they are within the cap, bit for bit, +inf and
+    nearest -1 beyond it; each nearest voxel within the cap is in O at that distance."""
+    full = DistanceField(occupied.shape, VOXEL)
+    full.recompute(occupied)
+    beyond = full.distance > field.cap_m
+    np.testing.assert_array_equal(field.distance, np.where(beyond, np.inf, full.distance))
+    assert np.all(field.nearest_flat[beyond] == -1)
+    near_flat = field.nearest_flat[~beyond]
+    assert np.all(near_flat >= 0)
+    near = np.stack(np.unravel_index(near_flat, occupied.shape))
+    assert occupied[tuple(near)].all()
+    own = np.stack([a[~beyond] for a in np.indices(occupied.shape)])
+    d = VOXEL * np.sqrt(((near - own) ** 2).sum(axis=0))
+    np.testing.assert_array_equal(d, field.distance[~beyond])
+
+
+@settings(max_examples=150, deadline=None)
+@given(histories(), st.sampled_from([0.2, 0.5, 1.1]), st.sampled_from([1.0, 0.85]),
+       st.booleans())
+def test_a_capped_field_is_the_full_one_up_to_its_cap(case, cap, full_fraction,
+                                                       no_margin) -> None:
+    """Capped: exact up to the cap, +inf beyond, after every update; also with the orphans'
+    box grown from no margin at all."""
+    shape, steps = case
+    field = DistanceField(shape, VOXEL, full_fraction, cap_m=cap)
+    if no_margin:
+        field._orphan_margin = lambda orphans: 0  # type: ignore[method-assign]
+    prev = np.zeros(shape, dtype=bool)
+    for occ in steps:
+        field.update(occ, np.flatnonzero(occ != prev))
+        check_capped(field, occ)
+        prev = occ
+
+
+def test_a_capped_field_recomputes_a_smaller_box() -> None:
+    """A new obstacle in a room: the capped field's box reaches the cap around it, the
+    uncapped one's as far as the old distances there reach."""
+    shape = (60, 40, 10)
+    occ = np.zeros(shape, dtype=bool)
+    occ[0, :, :] = occ[-1, :, :] = occ[:, 0, :] = occ[:, -1, :] = True
+    new = occ.copy()
+    new[28:30, 18:20, 4:6] = True  # a pillar stub in the middle, far from the walls
+    boxes = []
+    for cap in (np.inf, 0.6):
+        field = DistanceField(shape, VOXEL, cap_m=cap)
+        field.update(occ, np.flatnonzero(occ))
+        field.update(new, np.flatnonzero(new != occ))
+        assert field.box_updates == 1
+        boxes.append(field.box_voxels)
+        if cap < np.inf:
+            check_capped(field, new)
+    assert boxes[1] < 0.25 * boxes[0]
+
+
+def test_a_field_rejects_a_cap_that_is_not_positive() -> None:
+    for cap in (0.0, -1.0, float("nan")):
+        with pytest.raises(ValueError, match="cap_m"):
+            DistanceField((4, 4, 4), VOXEL, cap_m=cap)
+
+
 def test_update_rejects_a_grid_of_the_wrong_shape() -> None:
     field = DistanceField((4, 4, 4), VOXEL)
     with pytest.raises(ValueError, match="shape"):
@@ -140,6 +201,43 @@ def test_map_distance_follows_set_state_incrementally() -> None:
             assert np.all(m.state[tuple(grid.reshape(-1, 3).T)] == OCCUPIED)
         else:
             assert np.all(grid == -1)
+
+
+def test_a_capped_map_answers_as_the_full_one_within_its_cap() -> None:
+    """A map with a distance cap: its grid, nearest voxels and point distances equal the
+    uncapped map's where the nearest obstacle is within the cap, and say "none" beyond."""
+    shape, cap = (30, 20, 8), 0.9
+    hi = tuple(float(s) * VOXEL for s in shape)
+    params = MapParams(voxel_size_m=VOXEL, bounds_min_m=(0.0, 0.0, 0.0), bounds_max_m=hi)
+    full, capped = VoxelMap(params), VoxelMap(params, distance_cap_m=cap)
+    rng = np.random.default_rng(5)
+    points = rng.uniform((0.0, 0.0, 0.0), hi, size=(400, 3))
+    for _ in range(10):
+        ijk = np.stack([rng.integers(0, s, 4) for s in shape], axis=-1)
+        state = OCCUPIED if rng.random() < 0.7 else 1
+        full.set_state(ijk, state)
+        capped.set_state(ijk, state)
+        d = full.distance_grid()
+        within = d <= cap
+        np.testing.assert_array_equal(capped.distance_grid(), np.where(within, d, np.inf))
+        grid = capped.nearest_obstacle_index_grid()
+        assert np.all(grid[~within] == -1)
+        assert np.all(capped.state[tuple(grid[within].T)] == OCCUPIED)
+        # A point's nearest obstacle is one nearest to its voxel (of several equally near,
+        # the two maps may record different ones), none beyond the cap.
+        vox = capped.grid.index_of(points)
+        d_vox = d[tuple(vox.T)]
+        r_o = capped.nearest_obstacle_point(points)
+        near = d_vox <= cap
+        assert np.all(np.isnan(r_o[~near])) and not np.any(np.isnan(r_o[near]))
+        np.testing.assert_allclose(
+            np.linalg.norm(r_o[near] - capped.grid.center_of(vox[near]), axis=1), d_vox[near],
+            rtol=1e-12)
+        dp = capped.obstacle_distance(points)
+        np.testing.assert_allclose(dp[near], np.linalg.norm(points[near] - r_o[near], axis=1))
+        assert np.all(np.isinf(dp[~near]))
+        # Beyond the cap a point is at least the cap less half a voxel's diagonal from O.
+        assert np.all(full.obstacle_distance(points[~near]) >= cap - np.sqrt(3.0) / 2 * VOXEL)
 
 
 def test_deep_copy_is_independent_and_keeps_the_field() -> None:
