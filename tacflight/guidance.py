@@ -57,6 +57,7 @@ from tacflight.mapping.cover import CoverField, CoverView
 from tacflight.messages import DepthFrame, Pose, Setpoint, VehicleState, quat_from_euler
 from tacflight.params import Config, MapParams
 from tacflight.planning import GoalUnreachable, LpaStarPlanner, PlanTimeout, StartOccupied
+from tacflight.planning.cost import blocking_distance_m
 from tacflight.timing import StageTimes
 from tacflight.trajectory import (
     MpcInfeasible,
@@ -196,7 +197,9 @@ class Guidance:
         self.config = config
         self.params = config.guidance
         lo, hi = map_bounds
-        self.map = VoxelMap(config.map.with_bounds(tuple(lo), tuple(hi)))
+        map_params = config.map.with_bounds(tuple(lo), tuple(hi))
+        self.map = VoxelMap(map_params, distance_cap_m=distance_reach_m(
+            config, cover=self.params.cover_in_band_only))
         self.planner = LpaStarPlanner(self.map.grid, config.planning)
         self.goals: GoalSource = (goal_source if goal_source is not None
                                   else GoalSelector(config.exploration, self.map.grid,
@@ -224,6 +227,8 @@ class Guidance:
         band = np.flatnonzero(~self._out_of_band)
         if self.params.cover_in_band_only and band.size:
             self.cover = CoverField(self.map.grid, int(band[0]), int(band[-1]) + 1)
+        elif self.params.cover_in_band_only:  # no band: κ reads O's field, to μ7
+            self.map = VoxelMap(map_params, distance_cap_m=distance_reach_m(config, cover=False))
         self.planner.update_map(self._banded(self.map.distance_grid()), None, self._shelter())
         self.counters = GuidanceCounters()
         self.phase = Phase.TAKEOFF
@@ -1416,6 +1421,30 @@ def load_map(path: str | Path) -> VoxelMap:
         if len(ijk):
             vmap.set_state(ijk, value)
     return vmap
+
+
+def distance_reach_m(config: Config, cover: bool) -> float:
+    """How far [m] the guidance reads the distance field of O, and what it caps the map's
+    field at (:class:`~tacflight.mapping.VoxelMap` ``distance_cap_m``): beyond it every reader
+    answers as it would at any larger distance, so the capped field flies the same mission.
+
+    * LPA*'s weights (:func:`~tacflight.planning.cost.node_weights`) read d2 less
+      ``guidance.planning_margin_m`` (:meth:`Guidance._banded`): for blocking up to the
+      clearance plus half a voxel, and for κ up to μ7 unless κ is taken of the distance to
+      ``cover`` (:class:`~tacflight.mapping.cover.CoverField`, ``guidance.cover_in_band_only``).
+    * The MPC's final condition (25) reads d2(r̂_{k+ν_s}, O) from a point, through its voxel,
+      up to μ16 (constant beyond): a voxel beyond the cap puts the point at least the cap
+      less √3/2 voxel away.
+
+    One voxel more on top of the larger of the two.
+    """
+    h = config.map.voxel_size_m
+    planner = blocking_distance_m(config.planning, h)
+    if not cover:
+        planner = max(planner, config.planning.shelter_max_m)
+    planner += config.guidance.planning_margin_m
+    mpc = config.trajectory.open_distance_m + math.sqrt(3.0) / 2.0 * h
+    return max(planner, mpc) + h
 
 
 def _view_cone(config: Config) -> ViewCone | None:
