@@ -775,3 +775,42 @@ def test_the_unseen_zone_kept_incrementally_is_the_dilation_of_the_unseen_space(
         assert np.array_equal(np.sort(changed), np.flatnonzero(expected != before))
         n_changed += changed.size
     assert n_changed > 0
+
+
+@pytest.mark.parametrize("preset", ["tactical-greedy", "reckless-systematic"])
+@pytest.mark.parametrize("cover", [True, False])
+def test_the_capped_distance_field_gives_the_planner_and_the_mpc_what_a_full_one_does(
+        preset: str, cover: bool) -> None:
+    """The guidance caps its map's distance field (``distance_reach_m``): LPA*'s weights from
+    it equal those from an uncapped map of the same O, and where it says "beyond the cap" the
+    MPC's final condition (25) is the one the true distance gives."""
+    import dataclasses
+
+    from tacflight.guidance import distance_reach_m
+    from tacflight.mapping import VoxelMap
+    from tacflight.planning.cost import node_weights
+    from tacflight.trajectory.reference import final_accel_magnitude
+
+    cfg = load_config(preset)
+    cfg = dataclasses.replace(cfg, guidance=dataclasses.replace(cfg.guidance,
+                                                                cover_in_band_only=cover))
+    g = Guidance(cfg, BOUNDS, HOME)
+    assert g.map._field.cap_m == distance_reach_m(cfg, cover)
+    full = VoxelMap(g.map.params)
+    rng = np.random.default_rng(11)
+    ijk = np.stack([rng.integers(0, s, 6) for s in g.map.shape], axis=-1)
+    for m in (g.map, full):
+        m.set_state(ijk, OCCUPIED)
+    assert np.isinf(g.map.distance_grid()).any()  # the cap is reached somewhere
+    shelter = g._shelter()
+    h = g.map.voxel_size_m
+    np.testing.assert_array_equal(
+        node_weights(g._banded(g.map.distance_grid()), cfg.planning, h, shelter),
+        node_weights(g._banded(full.distance_grid()), cfg.planning, h, shelter))
+    lo, hi = np.asarray(BOUNDS[0]), np.asarray(BOUNDS[1])
+    points = rng.uniform(lo, hi, size=(3000, 3))
+    beyond = np.isinf(g.map.obstacle_distance(points))
+    assert beyond.any()
+    top = cfg.trajectory.open_final_accel_m_s2
+    assert all(final_accel_magnitude(float(d), cfg.trajectory) == top
+               for d in full.obstacle_distance(points[beyond]))
