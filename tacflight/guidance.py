@@ -226,7 +226,8 @@ class Guidance:
         """Cover for the shelter terms (``guidance.cover_in_band_only``), or None: all of O."""
         band = np.flatnonzero(~self._out_of_band)
         if self.params.cover_in_band_only and band.size:
-            self.cover = CoverField(self.map.grid, int(band[0]), int(band[-1]) + 1)
+            self.cover = CoverField(self.map.grid, int(band[0]), int(band[-1]) + 1,
+                                    cap_m=cover_reach_m(config))
         elif self.params.cover_in_band_only:  # no band: κ reads O's field, to μ7
             self.map = VoxelMap(map_params, distance_cap_m=distance_reach_m(config, cover=False))
         self.planner.update_map(self._banded(self.map.distance_grid()), None, self._shelter())
@@ -1445,6 +1446,16 @@ def distance_reach_m(config: Config, cover: bool) -> float:
     planner += config.guidance.planning_margin_m
     mpc = config.trajectory.open_distance_m + math.sqrt(3.0) / 2.0 * h
     return max(planner, mpc) + h
+
+
+def cover_reach_m(config: Config) -> float:
+    """How far [m] the guidance reads the distance to cover, and what it caps the cover field
+    at: κ of (5) reads it up to μ7 (1 beyond), and r_O of (22) at any distance, unless the
+    MPC's blend ignores r_O (μ13 = 1, the reckless trajectories: r̃ is then the stride's end
+    waypoint alone). So μ7 for those, +inf otherwise."""
+    if config.trajectory.coast_blend >= 1.0:
+        return config.planning.shelter_max_m
+    return math.inf
 
 
 def _view_cone(config: Config) -> ViewCone | None:

@@ -783,11 +783,13 @@ def test_the_capped_distance_field_gives_the_planner_and_the_mpc_what_a_full_one
         preset: str, cover: bool) -> None:
     """The guidance caps its map's distance field (``distance_reach_m``): LPA*'s weights from
     it equal those from an uncapped map of the same O, and where it says "beyond the cap" the
-    MPC's final condition (25) is the one the true distance gives."""
+    MPC's final condition (25) is the one the true distance gives; the cover field, capped at
+    μ7 where the MPC ignores r_O (reckless), gives the weights an uncapped one does."""
     import dataclasses
 
     from tacflight.guidance import distance_reach_m
     from tacflight.mapping import VoxelMap
+    from tacflight.mapping.cover import CoverField
     from tacflight.planning.cost import node_weights
     from tacflight.trajectory.reference import final_accel_magnitude
 
@@ -802,11 +804,17 @@ def test_the_capped_distance_field_gives_the_planner_and_the_mpc_what_a_full_one
     for m in (g.map, full):
         m.set_state(ijk, OCCUPIED)
     assert np.isinf(g.map.distance_grid()).any()  # the cap is reached somewhere
-    shelter = g._shelter()
+    shelter = full_shelter = g._shelter()
+    if g.cover is not None:  # the cover field, capped for reckless trajectories, and a full one
+        assert g.cover._field.cap_m == (cfg.planning.shelter_max_m if preset.startswith("reck")
+                                        else math.inf)
+        full_cover = CoverField(g.map.grid, g.cover.k0, g.cover.k1)
+        full_cover.sync(full)
+        full_shelter = full_cover.distance_grid()
     h = g.map.voxel_size_m
     np.testing.assert_array_equal(
         node_weights(g._banded(g.map.distance_grid()), cfg.planning, h, shelter),
-        node_weights(g._banded(full.distance_grid()), cfg.planning, h, shelter))
+        node_weights(g._banded(full.distance_grid()), cfg.planning, h, full_shelter))
     lo, hi = np.asarray(BOUNDS[0]), np.asarray(BOUNDS[1])
     points = rng.uniform(lo, hi, size=(3000, 3))
     beyond = np.isinf(g.map.obstacle_distance(points))

@@ -14,6 +14,8 @@ gives a frozen copy for a planner working on a map snapshot.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from tacflight.mapping.distance import DistanceField
@@ -53,17 +55,18 @@ class CoverField:
 
     :meth:`sync` brings it up to a map (incrementally: only the slab voxels that entered or
     left O since the last sync are handed to the distance field). ``k0 < k1`` must lie in
-    ``0 .. grid.shape[2]``; ``ValueError`` otherwise.
+    ``0 .. grid.shape[2]``; ``ValueError`` otherwise. ``cap_m``: keep distances up to this
+    [m] only, +inf (no nearest cover) beyond (:class:`DistanceField`; default +inf: all).
     """
 
-    def __init__(self, grid: VoxelGrid, k0: int, k1: int) -> None:
+    def __init__(self, grid: VoxelGrid, k0: int, k1: int, cap_m: float = math.inf) -> None:
         nz = grid.shape[2]
         if not 0 <= k0 < k1 <= nz:
             raise ValueError(f"cover layers {k0}..{k1} must satisfy 0 <= k0 < k1 <= {nz}")
         self.grid = grid
         self.k0, self.k1 = int(k0), int(k1)
         self._field = DistanceField((grid.shape[0], grid.shape[1], self.k1 - self.k0),
-                                    grid.voxel_size_m)
+                                    grid.voxel_size_m, cap_m=cap_m)
         self._occupied = np.zeros(self._field.shape, dtype=bool)
         self._full: tuple[int, np.ndarray] | None = None
         self.version = 0
@@ -86,7 +89,8 @@ class CoverField:
 
     def distance_grid(self) -> np.ndarray:
         """Distance [m] (nx, ny, nz) from each voxel centre of the slab to the nearest cover
-        voxel centre; +inf outside the slab and everywhere when there is no cover. Read-only."""
+        voxel centre; +inf outside the slab, everywhere when there is no cover, and beyond the
+        cap. Read-only."""
         if self._full is None or self._full[0] != self.version:
             full = np.full(self.grid.shape, np.inf)
             full[:, :, self.k0:self.k1] = self._field.distance
