@@ -13,6 +13,11 @@ second of insertion time), ``speedup`` (their ratio), ``occupied_iou`` and ``fre
 agreement of the two maps over the voxels of V: intersection over union of the occupied and of
 the explored-free voxels), and ``derived_p50_ms`` (median time to refresh the box-count tables
 and the distance field after a frame, what the planner needs next) against ``frame_period_ms``.
+Beside it, frame by frame on the same frames, the distance field of a map capped where the
+guidance caps it (``distance_cap_m``, :func:`tacflight.guidance.distance_reach_m` of
+``--preset``): ``distance_full_ms`` and ``distance_capped_ms`` (their sum over the frames),
+``distance_cap_speedup`` (their ratio) and ``distance_cap_mismatches`` (voxels where the capped
+field is not the full one within the cap and +inf beyond; 0 unless it is wrong).
 """
 
 from __future__ import annotations
@@ -33,6 +38,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--range", type=float, default=8.0, help="max range [m] (8)")
     parser.add_argument("--frames", type=int, default=40, help="frames of the fly-through (40)")
     parser.add_argument("--repeat", type=int, default=3, help="timing repetitions, best kept (3)")
+    parser.add_argument("--preset", default="tactical-greedy",
+                        help="the preset whose distance cap the capped field takes "
+                             "(tactical-greedy)")
 
 
 def _octomap_cloud(frame_depth: np.ndarray, rays: np.ndarray, scale: np.ndarray, pose: Any,
@@ -81,9 +89,10 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     from sitl.camera import DepthCamera
     from sitl.flythrough import flythrough_poses
     from sitl.world import load_world
+    from tacflight.guidance import distance_reach_m
     from tacflight.mapping import FREE, OCCUPIED, VoxelMap
     from tacflight.mapping.projection import pixel_rays, range_per_depth
-    from tacflight.params import CameraParams, MapParams
+    from tacflight.params import CameraParams, MapParams, load_config
 
     world = load_world(args.world)
     camera = CameraParams(
@@ -108,15 +117,29 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
             vmap.integrate(frame, pose)
         ours_s.append(time.perf_counter() - start)
 
-    # Derived state after each frame (what the planner asks for next), timed separately.
+    # Derived state after each frame (what the planner asks for next), timed separately; and
+    # the distance field of a map capped where the guidance caps it, frame by frame beside
+    # the full one.
     derived = []
+    full_s, capped_s = [], []
+    cap = distance_reach_m(load_config(args.preset), cover=True)
     vmap_d = VoxelMap(map_params)
+    vmap_c = VoxelMap(map_params, distance_cap_m=cap)
+    mismatches = 0
     for frame, pose in zip(frames, poses, strict=True):
         vmap_d.integrate(frame, pose)
+        vmap_c.integrate(frame, pose)
         start = time.perf_counter()
         vmap_d.box_counts(np.zeros(3, dtype=np.int64), np.asarray(vmap_d.shape))
-        vmap_d.distance_grid()
         derived.append(time.perf_counter() - start)
+        start = time.perf_counter()
+        d_full = vmap_d.distance_grid()
+        full_s.append(time.perf_counter() - start)
+        derived[-1] += full_s[-1]
+        start = time.perf_counter()
+        d_cap = vmap_c.distance_grid()
+        capped_s.append(time.perf_counter() - start)
+        mismatches += int(np.count_nonzero(d_cap != np.where(d_full <= cap, d_full, np.inf)))
 
     rays, scale = pixel_rays(camera), range_per_depth(camera)
     clouds = [
@@ -157,6 +180,11 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         "tacflight_frame_ms": 1e3 * ours_best / len(frames),
         "octomap_frame_ms": 1e3 * octo_best / len(frames),
         "derived_p50_ms": 1e3 * float(np.median(derived)),
+        "distance_cap_m": cap,
+        "distance_full_ms": 1e3 * sum(full_s),
+        "distance_capped_ms": 1e3 * sum(capped_s),
+        "distance_cap_speedup": sum(full_s) / max(sum(capped_s), 1e-12),
+        "distance_cap_mismatches": mismatches,
         "frame_period_ms": 1e3 / camera.rate_hz,
         "map_voxels": vmap.grid.n_voxels,
         "explored_voxels": int(np.count_nonzero(vmap.state)),

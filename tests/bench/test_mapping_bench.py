@@ -24,6 +24,10 @@ def test_mapping_bench_writes_its_figures(tmp_path: Path, capsys) -> None:
     # Agreement is not a timing: both maps see the same frames and must largely agree.
     assert figures["occupied_iou"] > 0.9
     assert figures["free_iou"] > 0.9
+    # The capped distance field beside the full one: the same within the cap, every frame.
+    assert figures["distance_cap_mismatches"] == 0
+    assert 1.0 < figures["distance_cap_m"] < 3.0
+    assert figures["distance_cap_speedup"] > 0
 
 
 def test_bad_world_is_a_clear_error(capsys) -> None:
