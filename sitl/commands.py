@@ -43,6 +43,7 @@ _ROWS = (
     ("Collisions", "collisions", "{:d}"),
     ("Landed at start", "landed", "{}"),
     ("Real-time factor", "realtime_factor", "{:.1f}"),
+    ("Real-time factor, CPU time", "realtime_factor_cpu", "{:.1f}"),
 )
 
 

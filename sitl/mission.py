@@ -87,6 +87,7 @@ def run_mission(
     if planner not in PLANNERS:
         raise ValueError(f"planner must be one of {', '.join(PLANNERS)}, got {planner!r}")
     wall0 = time.perf_counter()
+    cpu0 = time.process_time()
     voxel = config.map.voxel_size_m
     bounds = world.map_bounds(voxel)
     home = np.asarray(world.start_m, dtype=float)
@@ -181,6 +182,7 @@ def run_mission(
         positions.append(quad.position_enu_m.copy())
         phases.append(guidance.phase.value)
     wall = time.perf_counter() - wall0
+    cpu = time.process_time() - cpu0
     track = Track(np.asarray(times), np.asarray(positions))
     if explored_at_cov is None:
         explored_at_cov = int(np.count_nonzero(observable & guidance.map.explored))
@@ -224,6 +226,8 @@ def run_mission(
         "sim_time_s": t_end,
         "wall_s": wall,
         "realtime_factor": t_end / wall if wall > 0 else math.inf,
+        "cpu_s": cpu,
+        "realtime_factor_cpu": t_end / cpu if cpu > 0 else math.inf,
         "terminated": terminated,
         "timing": {**guidance.times.summary(), **sim_times.summary()},
         "counters": guidance.counters.as_dict(),
@@ -243,8 +247,11 @@ def _goal_figures(goals: Any) -> dict[str, int]:
     return out
 
 
-WALL_KEYS = ("wall_s", "realtime_factor", "timing")
+WALL_KEYS = ("wall_s", "realtime_factor", "cpu_s", "realtime_factor_cpu", "timing")
 """Figures that depend on the wall clock (left out when comparing runs for determinism).
+``cpu_s``: the process's CPU time over the mission (``time.process_time``), and
+``realtime_factor_cpu`` sim seconds per CPU second: on a shared machine the wall-clock factor
+follows the machine's load (the same mission ran at 9.9 and at 5.6), the CPU one much less.
 ``timing``: per stage (:mod:`tacflight.timing`), the guidance's (``map``, ``replan``,
 ``map_to_planner``, ``goal_selection``, ``path``, ``mpc``, ``mpc_infeasible``, ``osqp``) and
 the loop's (``guidance_step``, a whole :meth:`~tacflight.guidance.Guidance.step`;

@@ -43,6 +43,8 @@ def test_test_room_mission_covers_without_collision_and_lands() -> None:
     loop = sum(timing[k]["total_s"] for k in ("map", "guidance_step", "sim_camera",
                                                "sim_physics"))
     assert loop <= f["wall_s"]
+    assert f["cpu_s"] > 0
+    assert f["realtime_factor_cpu"] == pytest.approx(f["sim_time_s"] / f["cpu_s"])
     for stage in timing.values():
         assert 0 <= stage["p50_ms"] <= stage["p99_ms"] <= stage["max_ms"]
     json.dumps(f)  # the figures are JSON
