@@ -230,7 +230,8 @@ class Guidance:
                                     cap_m=cover_reach_m(config))
         elif self.params.cover_in_band_only:  # no band: κ reads O's field, to μ7
             self.map = VoxelMap(map_params, distance_cap_m=distance_reach_m(config, cover=False))
-        self.planner.update_map(self._banded(self.map.distance_grid()), None, self._shelter())
+        self.planner.update_map(self.map.distance_grid(), None, self._shelter(),
+                                self._banded_block)
         self.counters = GuidanceCounters()
         self.phase = Phase.TAKEOFF
         self.events: dict[str, float] = {}
@@ -509,16 +510,22 @@ class Guidance:
         outside the height band set just above 0: blocked for the planner (below the
         clearance) but not in O (a start there may plan out)."""
         d = np.asarray(distance_m, dtype=float)
+        return self._banded_block(d, tuple(slice(0, n) for n in d.shape))
+
+    def _banded_block(self, d: np.ndarray, sl: tuple[slice, ...]) -> np.ndarray:
+        """:meth:`_banded` of the part ``d`` (the box ``sl`` of the grid) of the distance field:
+        what the planner's graph weighs in the box it recomputes (``block`` of
+        :meth:`~tacflight.planning.graph.VoxelGraph.update`), elementwise the same."""
         margin = self.params.planning_margin_m
-        # In place, whole-grid passes (no gathers): this runs at every replan.
+        # In place, whole-box passes (no gathers): this runs at every replan.
         if margin > 0:
             out = np.subtract(d, margin)
             np.maximum(out, 1e-3, out=out)
             np.copyto(out, 0.0, where=d == 0.0)  # O stays O
         else:
             out = np.array(d)
-        np.minimum(out, 1e-3, out=out, where=self._out_of_band[None, None, :])
-        np.minimum(out, 1e-3, out=out, where=self._unseen_zone)
+        np.minimum(out, 1e-3, out=out, where=self._out_of_band[None, None, sl[2]])
+        np.minimum(out, 1e-3, out=out, where=self._unseen_zone[sl])
         return out
 
     def _unseen_geometry(self) -> tuple[np.ndarray, np.ndarray]:
@@ -611,8 +618,8 @@ class Guidance:
             changed = np.unique(np.concatenate(self._pending_o))
             self._pending_o.clear()
             with self.times.stage("map_to_planner"):
-                self.planner.update_map(self._banded(self.map.distance_grid()), changed,
-                                        self._shelter())
+                self.planner.update_map(self.map.distance_grid(), changed, self._shelter(),
+                                        self._banded_block)
         self._refresh_snapshot()
         pos = np.asarray(state.position_enu_m, dtype=float)
         mission = self._resume

@@ -18,6 +18,7 @@ from __future__ import annotations
 import itertools
 import math
 from array import array
+from collections.abc import Callable
 
 import numpy as np
 
@@ -138,6 +139,7 @@ class VoxelGraph:
     def update(
         self, distance_m: np.ndarray, o_changed_flat: np.ndarray | None = None,
         shelter_m: np.ndarray | None = None,
+        block: Callable[[np.ndarray, tuple[slice, ...]], np.ndarray] | None = None,
     ) -> np.ndarray:
         """Bring the weights to a distance field; return the vertex ids whose weight changed.
 
@@ -150,7 +152,9 @@ class VoxelGraph:
         compare every voxel. With it only the box within :attr:`influence_m` of those voxels is
         recomputed, which is exact: adding or removing an O voxel changes d2 only where it becomes
         or was the nearest obstacle, and a weight only changes where d2 is, or was, within the
-        shelter band or the clearance.
+        shelter band or the clearance. ``block(d, sl)``: what the weights are taken of, given
+        the part ``d`` = ``distance_m[sl]`` of the box ``sl`` recomputed (a transform done for
+        that box only; the guidance's margin and height band); default ``d`` itself.
         """
         distance = np.asarray(distance_m, dtype=np.float64)
         if distance.shape != self.grid.shape:
@@ -175,9 +179,9 @@ class VoxelGraph:
             hi = np.minimum(ijk.max(axis=0) + reach + 1, np.asarray(self.grid.shape))
         sl = tuple(slice(int(a), int(b)) for a, b in zip(lo, hi, strict=True))
         psl = tuple(slice(int(a) + 1, int(b) + 1) for a, b in zip(lo, hi, strict=True))
-        block = distance[sl]
-        self.obstacle[sl] = block == 0.0
-        new = node_weights(block, self.params, self.grid.voxel_size_m,
+        part = distance[sl] if block is None else block(distance[sl], sl)
+        self.obstacle[sl] = part == 0.0
+        new = node_weights(part, self.params, self.grid.voxel_size_m,
                            None if shelter is None else shelter[sl])
         old = self._weight_3d[psl]
         diff = np.nonzero(new != old)

@@ -139,16 +139,19 @@ class LpaStarPlanner:
     # ----------------------------------------------------------------------------------------
 
     def update_map(self, distance_m: np.ndarray, o_changed_flat: np.ndarray | None = None,
-                   shelter_m: np.ndarray | None = None) -> int:
+                   shelter_m: np.ndarray | None = None,
+                   block: Callable[[np.ndarray, tuple[slice, ...]], np.ndarray] | None = None,
+                   ) -> int:
         """Take the map's distance field d2(·, O) (nx, ny, nz) [m] after a map update.
 
         ``o_changed_flat``: flat indices of the voxels that entered or left O in the update(s)
         since the last call (limits the comparison to their neighbourhood), or ``None`` to
         compare every voxel. ``shelter_m``: the distance κ (5) is taken of, if not
-        ``distance_m`` (:meth:`VoxelGraph.update`). Returns the number of vertices whose weight
-        changed; they are repaired on the next :meth:`plan`.
+        ``distance_m``, and ``block``: a transform of the part of ``distance_m`` recomputed
+        (:meth:`VoxelGraph.update`). Returns the number of vertices whose weight changed; they
+        are repaired on the next :meth:`plan`.
         """
-        changed = self.graph.update(distance_m, o_changed_flat, shelter_m)
+        changed = self.graph.update(distance_m, o_changed_flat, shelter_m, block)
         if changed.size and self._root >= 0:
             self._pending.append(changed)
         return int(changed.size)

@@ -397,6 +397,35 @@ def test_traversable_grid_is_the_cost_modules_mask() -> None:
     np.testing.assert_array_equal(graph.traversable_grid(lo, hi), full[0:5, 3:10, 2:4])
 
 
+def test_a_block_transform_weighs_the_box_as_the_transformed_grid_does() -> None:
+    """``VoxelGraph.update(..., block=f)`` applies f to the recomputed box only: the weights
+    equal those of the grid transformed whole, through map changes in a corner and in the
+    middle (a transform that depends on where the box lies, as the guidance's band does)."""
+    rng = np.random.default_rng(9)
+    vm = random_map(rng, (16, 12, 8), 0.04)
+    p = PlanningParams(vehicle_radius_m=0.2)
+    lowered = rng.random(vm.shape) < 0.2  # voxels the transform pulls below the clearance
+
+    def f(d: np.ndarray, sl: tuple[slice, ...]) -> np.ndarray:
+        out = np.maximum(d - 0.1, 1e-3)
+        out[d == 0.0] = 0.0
+        return np.where(lowered[sl], np.minimum(out, 1e-3), out)
+
+    whole = tuple(slice(0, n) for n in vm.shape)
+    boxed, reference = VoxelGraph(vm.grid, p), VoxelGraph(vm.grid, p)
+    boxed.update(vm.distance_grid(), None, block=f)
+    reference.update(f(vm.distance_grid(), whole))
+    for ijk in ([1, 1, 1], [8, 6, 4]):
+        before = vm.state == OCCUPIED
+        vm.set_state(np.array([ijk]), OCCUPIED)
+        changed = np.flatnonzero(before != (vm.state == OCCUPIED))
+        a = boxed.update(vm.distance_grid(), changed, block=f)
+        b = reference.update(f(vm.distance_grid(), whole), changed)
+        assert a.size > 0
+        np.testing.assert_array_equal(np.sort(a), np.sort(b))
+        np.testing.assert_array_equal(boxed.weight_np, reference.weight_np)
+
+
 def test_planning_bench_runs_on_the_test_room() -> None:
     import argparse
 
