@@ -421,6 +421,7 @@ def visible_unexplored(
     occupied: np.ndarray,
     voxel_m: float,
     rays: tuple[int, int] = VIEW_RAYS,
+    box: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> np.ndarray:
     """The voxels of ``unexplored`` a level camera at the centre of ``eye_ijk``, turned to face
     ``target_ijk``, would see: (K,) flat indices (C order), sorted, unique.
@@ -431,6 +432,12 @@ def visible_unexplored(
     edge, and unexplored voxels count as transparent (they may be free), as next-best-view
     planners estimate a view's gain. The eye's own voxel is not counted. An estimate, not a
     promise: an unmapped patch of a solid's surface lets the rays into its interior.
+
+    ``box`` = (lo, hi) voxel indices (3,) each: only the seen voxels in the box [lo, hi), the
+    same ones as those of the whole result that lie in it, found by casting only the rays
+    that pass through the box, and each only until it has left it (a ray leaves a box once;
+    what it meets beyond cannot hide what it saw inside). A goal selection at a mission's
+    tail asks this of ~50 viewpoints, each for its partition's box alone.
     """
     shape = np.asarray(unexplored.shape)
     eye = np.asarray(eye_ijk, dtype=float).reshape(3) + 0.5
@@ -444,16 +451,45 @@ def visible_unexplored(
     dirs = np.stack([np.cos(e) * np.cos(a), np.cos(e) * np.sin(a), np.sin(e)],
                     axis=-1).reshape(-1, 3)
     t = np.arange(0.5, reach / voxel_m + 1e-9, 0.5)
+    t_end = None
+    if box is not None:
+        lo_b, hi_b = (np.asarray(v, dtype=float).reshape(3) for v in box)
+        t_end = _exit_along(eye, dirs, lo_b, hi_b)
+        keep = t_end >= t[0]
+        dirs, t_end = dirs[keep], t_end[keep]
+        if dirs.shape[0] == 0:
+            return np.zeros(0, dtype=np.int64)
+        t = t[: int(np.searchsorted(t, float(t_end.max()), side="right"))]
     cells = np.floor(eye + t[None, :, None] * dirs[:, None, :]).astype(np.int64)  # (R, S, 3)
     inside = ((cells >= 0) & (cells < shape)).all(axis=2)
     cells = np.where(inside[..., None], cells, 0)
     i, j, k = cells[..., 0], cells[..., 1], cells[..., 2]
     stop = occupied[i, j, k] | ~inside
     seen = ~np.logical_or.accumulate(stop, axis=1) & unexplored[i, j, k]
-    own = (cells == np.floor(eye).astype(np.int64)).all(axis=2)
-    flat = np.ravel_multi_index((i[seen & ~own], j[seen & ~own], k[seen & ~own]),
-                                unexplored.shape)
+    seen &= ~(cells == np.floor(eye).astype(np.int64)).all(axis=2)  # not the eye's own voxel
+    if box is not None:
+        lo_i, hi_i = (np.asarray(v, dtype=np.int64).reshape(3) for v in box)
+        seen &= ((cells >= lo_i) & (cells < hi_i)).all(axis=2)
+    flat = np.ravel_multi_index((i[seen], j[seen], k[seen]), unexplored.shape)
     return np.unique(flat)
+
+
+def _exit_along(eye: np.ndarray, dirs: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """For rays from ``eye`` (3,) along ``dirs`` (R, 3) (voxel units), how far (R,) each runs
+    before it has left the box [lo, hi) for good, with a voxel to spare; -inf for a ray that
+    never enters it (slab test on the box grown by a voxel, so that rounding cannot drop a
+    sample that lies in the box)."""
+    lo_g, hi_g = lo - 1.0, hi + 1.0
+    with np.errstate(divide="ignore", invalid="ignore"):
+        inv = 1.0 / dirs
+        t0 = (lo_g - eye) * inv
+        t1 = (hi_g - eye) * inv
+    near = np.where(dirs == 0.0, np.where((eye >= lo_g) & (eye <= hi_g), -np.inf, np.inf),
+                    np.minimum(t0, t1))
+    far = np.where(dirs == 0.0, np.where((eye >= lo_g) & (eye <= hi_g), np.inf, -np.inf),
+                   np.maximum(t0, t1))
+    t_in, t_out = near.max(axis=1), far.min(axis=1)
+    return np.where((t_in <= t_out) & (t_out >= 0.0), t_out + 1.0, -np.inf)
 
 
 def view_target(part: Partition, index: int, unexplored: np.ndarray) -> np.ndarray | None:
@@ -690,10 +726,9 @@ class GoalSelector:
                                        self.grid.origin, self.grid.voxel_size_m, position_m)
             if viewpoint is None:
                 continue
-            seen = visible_unexplored(self.view, viewpoint, target, unexplored, occupied,
-                                      self.grid.voxel_size_m)
-            ijk = np.stack(np.unravel_index(seen, unexplored.shape), axis=-1)
-            in_box = int(np.count_nonzero(((ijk >= part.lo[i]) & (ijk < part.hi[i])).all(axis=1)))
+            in_box = int(visible_unexplored(self.view, viewpoint, target, unexplored, occupied,
+                                            self.grid.voxel_size_m,
+                                            box=(part.lo[i], part.hi[i])).size)
             if in_box >= max(self.params.min_progress_voxels, need[i]):
                 out[int(i)] = (target, viewpoint, in_box)
             else:

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from tacflight.exploration import (
     GoalSelector,
@@ -589,6 +591,34 @@ def test_the_view_estimate_is_the_field_of_view_up_to_the_first_occupied_voxel()
                                 VOXEL)
     assert 0 < len(walled) < len(seen_open)
     assert np.unravel_index(walled, shape)[0].max() < 30
+
+
+@settings(max_examples=120, deadline=None)
+@given(st.integers(0, 2**31 - 1), st.floats(0.0, 0.2), st.floats(0.2, 0.9))
+def test_the_view_estimate_in_a_box_is_the_whole_estimate_cut_to_the_box(
+        seed: int, density: float, mapped: float) -> None:
+    """``visible_unexplored(box=)`` casts only the rays through the box, each until it has
+    left it: the voxels it finds are those of the whole estimate that lie in the box, for
+    boxes around, beside, behind and enclosing the eye, with walls in the way."""
+    rng = np.random.default_rng(seed)
+    shape = (30, 26, 12)
+    occupied = rng.random(shape) < density
+    unexplored = (rng.random(shape) > mapped) & ~occupied
+    eye = rng.integers(0, shape)
+    occupied[tuple(eye)] = False
+    target = rng.integers(0, shape)
+    whole = visible_unexplored(WIDE_CONE, eye, target, unexplored, occupied, VOXEL)
+    ijk = np.stack(np.unravel_index(whole, shape), axis=-1)
+    for _ in range(4):
+        lo = rng.integers(0, shape)
+        hi = np.minimum(lo + rng.integers(1, 12, size=3), shape)
+        in_box = whole[((ijk >= lo) & (ijk < hi)).all(axis=1)]
+        got = visible_unexplored(WIDE_CONE, eye, target, unexplored, occupied, VOXEL,
+                                 box=(lo, hi))
+        np.testing.assert_array_equal(got, in_box)
+    everything = visible_unexplored(WIDE_CONE, eye, target, unexplored, occupied, VOXEL,
+                                    box=(np.zeros(3, dtype=np.int64), np.asarray(shape)))
+    np.testing.assert_array_equal(everything, whole)
 
 
 def _pocket_hall(sealed: bool) -> tuple[VoxelMap, np.ndarray]:
