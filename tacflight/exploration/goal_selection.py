@@ -548,6 +548,18 @@ class _Stands:
             return self.bottom, self.bottom_m
         return self.all, self.all_m
 
+    def within(self, target_ijk: np.ndarray, reach: int) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`for_target`'s candidates whose x index is within ``reach`` voxels of the
+        target's, in the same order: a contiguous run of them, since every set is in C order
+        (x index first). What :func:`find_viewpoint` keeps of the candidates is the same when
+        ``reach`` covers the cone's range, found without measuring the whole band."""
+        cells, centres = self.for_target(target_ijk)
+        x = cells[:, 0]
+        i = int(target_ijk[0])
+        a = int(np.searchsorted(x, i - reach, side="left"))
+        b = int(np.searchsorted(x, i + reach, side="right"))
+        return cells[a:b], centres[a:b]
+
 
 class GoalSelector:
     """Algorithm 1 over a growing map, with retirement of partitions that stop progressing.
@@ -717,11 +729,12 @@ class GoalSelector:
         unexplored = ~(np.asarray(voxel_map.explored) | self.retired)
         occupied = np.asarray(voxel_map.occupied)
         need = (1.0 - self.params.coverage_ratio) * part.total
+        reach = math.ceil(self.view.range_m / self.grid.voxel_size_m) + 1
         for i in todo:
             target = view_target(part, int(i), unexplored)
             if target is None:
                 continue
-            cells, centres = stands.for_target(target)
+            cells, centres = stands.within(target, reach)
             viewpoint = find_viewpoint(self.view, target, cells, centres, occupied,
                                        self.grid.origin, self.grid.voxel_size_m, position_m)
             if viewpoint is None:

@@ -453,6 +453,36 @@ def test_viewpoint_sees_the_target_within_the_cone_nearest_the_vehicle() -> None
     assert np.linalg.norm(vm.grid.origin + (vp + 0.5) * VOXEL - vehicle) == pytest.approx(best)
 
 
+def test_the_stands_within_reach_give_the_viewpoint_all_of_them_give() -> None:
+    """``_Stands.within`` keeps the candidates whose x index lies within reach of the target's,
+    in their order: find_viewpoint picks the same viewpoint from them as from all, for targets
+    over the hall at every height (above, within and below the band's reach)."""
+    import math
+
+    from tacflight.exploration.goal_selection import _Stands
+
+    vm, trav = tall_hall()
+    stands = _Stands(trav, vm.grid)
+    rng = np.random.default_rng(2)
+    vehicle = np.array([1.0, 2.0, 1.0])
+    found = 0
+    for trial in range(60):
+        target = rng.integers(0, vm.shape)
+        cone = ViewCone(slope=0.5, range_m=float(rng.uniform(1.0, 4.0)), ring_m=1.0)
+        reach = math.ceil(cone.range_m / VOXEL) + 1
+        cells, centres = stands.for_target(target)
+        near, near_m = stands.within(target, reach)
+        np.testing.assert_array_equal(near, cells[np.abs(cells[:, 0] - target[0]) <= reach])
+        args = (vm.occupied, vm.grid.origin, VOXEL, vehicle)
+        full = find_viewpoint(cone, target, cells, centres, *args)
+        cut = find_viewpoint(cone, target, near, near_m, *args)
+        assert (full is None) == (cut is None), trial
+        if full is not None:
+            found += 1
+            np.testing.assert_array_equal(full, cut)
+    assert found >= 10
+
+
 def test_no_viewpoint_through_a_wall_or_out_of_the_cone() -> None:
     vm, trav = tall_hall()
     cells = np.argwhere(trav)
