@@ -451,7 +451,6 @@ def visible_unexplored(
     dirs = np.stack([np.cos(e) * np.cos(a), np.cos(e) * np.sin(a), np.sin(e)],
                     axis=-1).reshape(-1, 3)
     t = np.arange(0.5, reach / voxel_m + 1e-9, 0.5)
-    t_end = None
     if box is not None:
         lo_b, hi_b = (np.asarray(v, dtype=float).reshape(3) for v in box)
         t_end = _exit_along(eye, dirs, lo_b, hi_b)
