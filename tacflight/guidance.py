@@ -54,6 +54,7 @@ from tacflight.exploration import GoalSelector, ViewCone
 from tacflight.exploration.goal_selection import first_in_sight
 from tacflight.mapping import FREE, OCCUPIED, UNEXPLORED, VoxelMap
 from tacflight.mapping.cover import CoverField, CoverView
+from tacflight.mapping.grid import VoxelGrid
 from tacflight.messages import DepthFrame, Pose, Setpoint, VehicleState, quat_from_euler
 from tacflight.params import Config, MapParams
 from tacflight.planning import GoalUnreachable, LpaStarPlanner, PlanTimeout, StartOccupied
@@ -198,8 +199,20 @@ class Guidance:
         self.params = config.guidance
         lo, hi = map_bounds
         map_params = config.map.with_bounds(tuple(lo), tuple(hi))
-        self.map = VoxelMap(map_params, distance_cap_m=distance_reach_m(
-            config, cover=self.params.cover_in_band_only))
+        self.home_enu_m = np.asarray(home_enu_m, dtype=float).copy()
+        if self.home_enu_m.shape != (3,) or not np.all(np.isfinite(self.home_enu_m)):
+            raise ValueError(f"home_enu_m must be 3 finite numbers, got {home_enu_m!r}")
+        # The map's grid, as VoxelMap builds it: the band decides how far the map's field
+        # is read (distance_reach_m), so it is known before the map is made.
+        grid = VoxelGrid.covering(np.asarray(lo, dtype=float), np.asarray(hi, dtype=float),
+                                  map_params.voxel_size_m)
+        zc = grid.centers()[2]
+        self._out_of_band = ((zc < self.home_enu_m[2] - self.params.flight_floor_below_home_m)
+                             | (zc > self.home_enu_m[2] + self.params.flight_ceiling_above_home_m))
+        band = np.flatnonzero(~self._out_of_band)
+        use_cover = bool(self.params.cover_in_band_only and band.size)
+        self.map = VoxelMap(map_params, distance_cap_m=distance_reach_m(config, cover=use_cover))
+        assert self.map.grid == grid
         self.planner = LpaStarPlanner(self.map.grid, config.planning)
         self.goals: GoalSource = (goal_source if goal_source is not None
                                   else GoalSelector(config.exploration, self.map.grid,
@@ -211,25 +224,17 @@ class Guidance:
         (a replanning tick, of which ``map_to_planner``, ``goal_selection`` and ``path``),
         ``mpc`` (a solve; ``mpc_infeasible`` again for those that found nothing) and ``osqp``
         (OSQP's run time of the solves in it, as OSQP reports it)."""
-        self.home_enu_m = np.asarray(home_enu_m, dtype=float).copy()
-        if self.home_enu_m.shape != (3,) or not np.all(np.isfinite(self.home_enu_m)):
-            raise ValueError(f"home_enu_m must be 3 finite numbers, got {home_enu_m!r}")
-        zc = self.map.grid.centers()[2]
-        self._out_of_band = ((zc < self.home_enu_m[2] - self.params.flight_floor_below_home_m)
-                             | (zc > self.home_enu_m[2] + self.params.flight_ceiling_above_home_m))
         self._unseen_layers, self._unseen_ball = self._unseen_geometry()
         self._unseen_zone = np.zeros(self.map.shape, dtype=bool)
         self._unseen_counted: np.ndarray | None = None  # what the zone was grown from
         self._unseen_version = -1
         self._update_unseen_zone()
         self.cover: CoverField | None = None
-        """Cover for the shelter terms (``guidance.cover_in_band_only``), or None: all of O."""
-        band = np.flatnonzero(~self._out_of_band)
-        if self.params.cover_in_band_only and band.size:
+        """Cover for the shelter terms (``guidance.cover_in_band_only``), or None: all of O
+        (also when no layer of the map lies in the flight band)."""
+        if use_cover:
             self.cover = CoverField(self.map.grid, int(band[0]), int(band[-1]) + 1,
                                     cap_m=cover_reach_m(config))
-        elif self.params.cover_in_band_only:  # no band: κ reads O's field, to μ7
-            self.map = VoxelMap(map_params, distance_cap_m=distance_reach_m(config, cover=False))
         self.planner.update_map(self.map.distance_grid(), None, self._shelter(),
                                 self._banded_block)
         self.counters = GuidanceCounters()

@@ -822,3 +822,17 @@ def test_the_capped_distance_field_gives_the_planner_and_the_mpc_what_a_full_one
     top = cfg.trajectory.open_final_accel_m_s2
     assert all(final_accel_magnitude(float(d), cfg.trajectory) == top
                for d in full.obstacle_distance(points[beyond]))
+
+
+def test_without_a_band_layer_there_is_no_cover_and_the_field_reaches_to_mu7() -> None:
+    """A home so high above the map that no layer lies in the flight band: κ then reads O's
+    own field, so the map's field is capped no shorter than μ7 (plus the margin)."""
+    from tacflight.guidance import distance_reach_m
+
+    cfg = load_config("reckless-systematic")
+    g = Guidance(cfg, BOUNDS, np.array([1.5, 1.5, 9.0]))
+    assert g.cover is None
+    cap = g.map._field.cap_m
+    assert cap == distance_reach_m(cfg, cover=False)
+    assert cap >= cfg.planning.shelter_max_m + cfg.guidance.planning_margin_m
+    assert cap > distance_reach_m(cfg, cover=True)

@@ -39,6 +39,16 @@ def check(field: DistanceField, occupied: np.ndarray) -> None:
     np.testing.assert_array_equal(d, field.distance)
 
 
+def replay(field: DistanceField, steps, check_step) -> None:
+    """Update ``field`` through the O grids ``steps`` from an empty O, with the voxels that
+    changed each time, and ``check_step(field, occ)`` after every update."""
+    prev = np.zeros(field.shape, dtype=bool)
+    for occ in steps:
+        field.update(occ, np.flatnonzero(occ != prev))
+        check_step(field, occ)
+        prev = occ
+
+
 @st.composite
 def histories(draw):
     """A grid shape and a sequence of O grids, each a few boxes and voxels away from the last:
@@ -70,13 +80,7 @@ def test_incremental_updates_equal_a_full_transform(case, full_fraction) -> None
     """Exact after every update; with ``full_fraction`` 1 every update after the first is a
     box update (the box may grow to the whole grid)."""
     shape, steps = case
-    field = DistanceField(shape, VOXEL, full_fraction)
-    prev = np.zeros(shape, dtype=bool)
-    for occ in steps:
-        changed = np.flatnonzero(occ != prev)
-        field.update(occ, changed)
-        check(field, occ)
-        prev = occ
+    replay(DistanceField(shape, VOXEL, full_fraction), steps, check)
 
 
 def test_a_small_change_in_a_large_map_recomputes_a_box() -> None:
@@ -108,11 +112,7 @@ def test_a_box_too_small_for_the_orphans_is_grown(case) -> None:
     shape, steps = case
     field = DistanceField(shape, VOXEL, full_fraction=1.0)
     field._orphan_margin = lambda orphans: 0  # type: ignore[method-assign]
-    prev = np.zeros(shape, dtype=bool)
-    for occ in steps:
-        field.update(occ, np.flatnonzero(occ != prev))
-        check(field, occ)
-        prev = occ
+    replay(field, steps, check)
 
 
 def check_capped(field: DistanceField, occupied: np.ndarray) -> None:
@@ -143,11 +143,7 @@ def test_a_capped_field_is_the_full_one_up_to_its_cap(case, cap, full_fraction,
     field = DistanceField(shape, VOXEL, full_fraction, cap_m=cap)
     if no_margin:
         field._orphan_margin = lambda orphans: 0  # type: ignore[method-assign]
-    prev = np.zeros(shape, dtype=bool)
-    for occ in steps:
-        field.update(occ, np.flatnonzero(occ != prev))
-        check_capped(field, occ)
-        prev = occ
+    replay(field, steps, check_capped)
 
 
 def test_a_capped_field_recomputes_a_smaller_box() -> None:
