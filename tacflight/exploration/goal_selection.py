@@ -204,6 +204,22 @@ def sufficiently_unexplored(part: Partition, params: ExplorationParams) -> np.nd
     return part.unexplored >= (1.0 - params.coverage_ratio) * part.total
 
 
+def proximal_rank(barycenters_m: np.ndarray, position_m: np.ndarray, direction: np.ndarray,
+                  heading_weight: float) -> np.ndarray:
+    """(M,) the rank of P_prox's rule (module docstring): d (1 + w (1 - cos θ)), or d without
+    a direction of motion. ``barycenters_m``: (M, 3) [m]; ``position_m``: (3,) [m];
+    ``direction``: (3,) any length, zero for none."""
+    d_vec = np.asarray(barycenters_m, dtype=float) - np.asarray(position_m, dtype=float)
+    dist = np.linalg.norm(d_vec, axis=1)
+    u = np.asarray(direction, dtype=float)
+    speed = float(np.linalg.norm(u))
+    if speed > 0 and heading_weight > 0:
+        with np.errstate(invalid="ignore", divide="ignore"):
+            cos = np.where(dist > 0, (d_vec @ (u / speed)) / dist, 1.0)
+        return dist * (1.0 + heading_weight * (1.0 - cos))
+    return dist
+
+
 def proximal_index(
     barycenters_m: np.ndarray,
     mask: np.ndarray,
@@ -219,16 +235,7 @@ def proximal_index(
     idx = np.flatnonzero(mask)
     if idx.size == 0:
         return -1
-    d_vec = barycenters_m[idx] - np.asarray(position_m, dtype=float)
-    dist = np.linalg.norm(d_vec, axis=1)
-    u = np.asarray(direction, dtype=float)
-    speed = float(np.linalg.norm(u))
-    if speed > 0 and heading_weight > 0:
-        with np.errstate(invalid="ignore", divide="ignore"):
-            cos = np.where(dist > 0, (d_vec @ (u / speed)) / dist, 1.0)
-        rank = dist * (1.0 + heading_weight * (1.0 - cos))
-    else:
-        rank = dist
+    rank = proximal_rank(barycenters_m[idx], position_m, direction, heading_weight)
     return int(idx[int(np.argmin(rank))])
 
 
@@ -650,24 +657,22 @@ class GoalSelector:
         done = explored | self.retired
         part = self.partition(voxel_map)
         accessible = box_sums(reachable & ~done, part.lo, part.hi) > 0
-        views: dict[int, tuple[np.ndarray, np.ndarray, int]] = {}
+        view: tuple[np.ndarray, np.ndarray, int] | None = None
+        chosen = None
         if self.view is not None and is_covered(part, accessible, self.params):
             # What the planner can reach is covered: now what can only be seen.
-            views = self._viewable(part, accessible, voxel_map, _Stands(reachable, self.grid),
-                                   position_m)
-            for i in views:
-                accessible[i] = True
-        chosen = None
-        if views:
-            chosen = self._nearest_view(part, views, position_m, direction)
+            found = self._nearest_view(part, accessible, voxel_map,
+                                       _Stands(reachable, self.grid), position_m, direction)
+            if found is not None:
+                chosen, view = found
         elif not is_covered(part, accessible, self.params):
             chosen = choose_partition(part, accessible, self.params, position_m, direction)
         if chosen is None:
             self.current = None
             return None
         index, i_prox, i_max, x, contained = chosen
-        if index in views:
-            target, viewpoint, view_estimate = views[index]
+        if view is not None:
+            target, viewpoint, view_estimate = view
             goal = self.grid.center_of(viewpoint)
             goal_ijk, snapped = target, True
             self.viewpoint_goals += 1
@@ -686,7 +691,7 @@ class GoalSelector:
             contained=contained,
             snapped=snapped,
             partition=part,
-            viewpoint=index in views,
+            viewpoint=view is not None,
             view_estimate=view_estimate,
         )
         self.goals_selected += 1
@@ -697,38 +702,32 @@ class GoalSelector:
         self.current = choice
         return choice
 
-    def _nearest_view(self, part: Partition,
-                      views: dict[int, tuple[np.ndarray, np.ndarray, int]],
-                      position_m: np.ndarray, direction: np.ndarray
-                      ) -> tuple[int, int, int, np.ndarray, bool]:
-        """The viewable partition whose viewpoint is the proximal one (P_prox's rule on the
-        viewpoints, whatever μ2), as :func:`choose_partition`'s tuple (P_max: the viewable
-        one with most unexplored voxels; x: that viewpoint)."""
-        index = np.fromiter(views, dtype=np.int64, count=len(views))
-        points = self.grid.center_of(np.stack([views[int(i)][1] for i in index]))
-        k = proximal_index(points, np.ones(index.size, dtype=bool), position_m, direction,
-                           self.params.heading_weight)
-        in_views = np.zeros(part.total.shape, dtype=bool)
-        in_views[index] = True
-        i_max = max_unexplored_index(part, in_views, position_m)
-        return int(index[k]), int(index[k]), i_max, points[k].copy(), True
+    def _nearest_view(self, part: Partition, reached: np.ndarray, voxel_map: VoxelMap,
+                      stands: _Stands, position_m: np.ndarray, direction: np.ndarray
+                      ) -> tuple[tuple[int, int, int, np.ndarray, bool],
+                                 tuple[np.ndarray, np.ndarray, int]] | None:
+        """The viewable partition (module docstring) whose viewpoint is the proximal one
+        (P_prox's rule on the viewpoints, whatever μ2), as :func:`choose_partition`'s tuple
+        (P_max: the one with a viewpoint and most unexplored voxels; x: the viewpoint) with
+        (target voxel, viewpoint voxel, estimate); None if no partition is viewable.
 
-    def _viewable(self, part: Partition, reached: np.ndarray, voxel_map: VoxelMap,
-                  stands: _Stands, position_m: np.ndarray
-                  ) -> dict[int, tuple[np.ndarray, np.ndarray, int]]:
-        """{partition index: (target voxel, viewpoint voxel, estimate)} for the sufficiently
-        unexplored partitions without a reachable voxel that have a viewpoint from which the
-        camera would see at least (1 - μ1) n of their unexplored voxels (module docstring;
-        the estimate is that number, :func:`visible_unexplored` within the box)."""
+        A partition is viewable when it is sufficiently unexplored, holds no reachable voxel,
+        has a viewpoint, and the camera would see at least (1 - μ1) n of its unexplored
+        voxels from there (the estimate: :func:`visible_unexplored` within its box). The
+        estimates are made nearest viewpoint first, until one passes: the choice is the one
+        the whole set would give (the lowest rank among those that pass, ties to the lower
+        index, as a stable order keeps them), and ``views_rejected`` counts only the
+        estimates made (warehouse, tactical: 2,647 estimates took 4.8 s of 72.5 s, each
+        selection estimating every candidate when one was flown to)."""
         assert self.view is not None
-        out: dict[int, tuple[np.ndarray, np.ndarray, int]] = {}
         todo = np.flatnonzero(sufficiently_unexplored(part, self.params) & ~reached)
         if todo.size == 0 or stands.all.size == 0:
-            return out
+            return None
         unexplored = ~(np.asarray(voxel_map.explored) | self.retired)
         occupied = np.asarray(voxel_map.occupied)
         need = (1.0 - self.params.coverage_ratio) * part.total
         reach = math.ceil(self.view.range_m / self.grid.voxel_size_m) + 1
+        found: list[tuple[int, np.ndarray, np.ndarray]] = []
         for i in todo:
             target = view_target(part, int(i), unexplored)
             if target is None:
@@ -736,16 +735,26 @@ class GoalSelector:
             cells, centres = stands.within(target, reach)
             viewpoint = find_viewpoint(self.view, target, cells, centres, occupied,
                                        self.grid.origin, self.grid.voxel_size_m, position_m)
-            if viewpoint is None:
-                continue
+            if viewpoint is not None:
+                found.append((int(i), target, viewpoint))
+        if not found:
+            return None
+        points = self.grid.center_of(np.stack([v for _, _, v in found]))
+        rank = proximal_rank(points, position_m, direction, self.params.heading_weight)
+        for k in np.argsort(rank, kind="stable"):
+            index, target, viewpoint = found[int(k)]
             in_box = int(visible_unexplored(self.view, viewpoint, target, unexplored, occupied,
                                             self.grid.voxel_size_m,
-                                            box=(part.lo[i], part.hi[i])).size)
-            if in_box >= max(self.params.min_progress_voxels, need[i]):
-                out[int(i)] = (target, viewpoint, in_box)
-            else:
+                                            box=(part.lo[index], part.hi[index])).size)
+            if in_box < max(self.params.min_progress_voxels, need[index]):
                 self.views_rejected += 1
-        return out
+                continue
+            with_view = np.zeros(part.total.shape, dtype=bool)
+            with_view[[j for j, _, _ in found]] = True
+            i_max = max_unexplored_index(part, with_view, position_m)
+            return ((index, index, i_max, points[int(k)].copy(), True),
+                    (target, viewpoint, in_box))
+        return None
 
     def _end_attempt(self, voxel_map: VoxelMap, position_m: np.ndarray) -> None:
         attempt = self._attempt

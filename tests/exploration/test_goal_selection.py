@@ -14,6 +14,7 @@ from tacflight.exploration import (
     choose_partition,
     find_viewpoint,
     goal_in_partition,
+    goal_selection,
     is_covered,
     proximal_index,
     reachable_mask,
@@ -651,22 +652,31 @@ def test_the_view_estimate_in_a_box_is_the_whole_estimate_cut_to_the_box(
     np.testing.assert_array_equal(everything, whole)
 
 
-def _pocket_hall(sealed: bool) -> tuple[VoxelMap, np.ndarray]:
+POCKET_FAR = (np.array([18, 4, 12]), np.array([24, 4, 12]))
+"""A pocket's box (lo; 6 x 4 x 4 voxels) and its exposed voxel, in the octant x >= 4 m."""
+POCKET_NEAR = (np.array([2, 4, 12]), np.array([8, 4, 12]))
+"""The same in the octant x < 4 m, exposed beside its +x face (toward its viewpoints)."""
+
+
+def _pocket_hall(sealed: bool, *more: tuple[np.ndarray, np.ndarray, bool]
+                 ) -> tuple[VoxelMap, np.ndarray]:
     """The tall hall all mapped but for 16 unexplored voxels in a pocket under the ceiling
     and one exposed voxel beside it, nearest the partition's barycenter; ``sealed``: the
-    pocket's walls are mapped occupied (as a solid's surface), else free."""
+    pocket's walls are mapped occupied (as a solid's surface), else free. ``more``: other
+    pockets (lo, exposed voxel, sealed)."""
     vm = VoxelMap(MapParams(voxel_size_m=VOXEL, bounds_min_m=(0, 0, 0), bounds_max_m=(8, 4, 4)))
     ijk = np.argwhere(np.ones(vm.shape, dtype=bool))
     vm.set_state(ijk, FREE)
     trav = np.zeros(vm.shape, dtype=bool)
     trav[:, :, 2:6] = True
-    lo, hi = np.array([18, 4, 12]), np.array([24, 8, 16])
-    pocket = ijk[((ijk >= lo) & (ijk < hi)).all(axis=1)]
-    inner = ((pocket > lo) & (pocket < hi - 1)).all(axis=1)
-    if sealed:
-        vm.set_state(pocket[~inner], OCCUPIED)
-    vm.set_state(pocket[inner], 0)
-    vm.set_state(np.array([[24, 4, 12]]), 0)
+    for lo, exposed, walled in ((*POCKET_FAR, sealed), *more):
+        hi = lo + np.array([6, 4, 4])
+        pocket = ijk[((ijk >= lo) & (ijk < hi)).all(axis=1)]
+        inner = ((pocket > lo) & (pocket < hi - 1)).all(axis=1)
+        if walled:
+            vm.set_state(pocket[~inner], OCCUPIED)
+        vm.set_state(pocket[inner], 0)
+        vm.set_state(exposed[None, :], 0)
     return vm, trav
 
 
@@ -688,3 +698,32 @@ def test_a_viewpoint_that_would_show_too_little_is_not_taken(sealed: bool) -> No
         assert choice is not None and choice.viewpoint and selector.views_rejected == 0
         assert tuple(choice.goal_voxel) == (24, 4, 12)
         assert 0.001 * part.total[box] <= choice.view_estimate <= 17
+
+
+@pytest.mark.parametrize(("x_m", "estimates"), [(1.0, 1), (7.0, 2)])
+def test_view_estimates_are_made_nearest_viewpoint_first_until_one_passes(
+        x_m: float, estimates: int, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Two partitions with a viewpoint: the pocket in x >= 4 m open (its estimate passes),
+    the one in x < 4 m sealed (it fails). Each is seen from the other half of the hall. From
+    x = 1 m the open pocket's viewpoint ranks first: one estimate, none rejected. From x = 7 m
+    the sealed one's does: it is estimated, rejected, and the open one is taken, as the
+    whole set of estimates would choose."""
+    vm, trav = _pocket_hall(False, (*POCKET_NEAR, True))
+    params = ExplorationParams(coverage_ratio=0.999, min_half_edge_m=2.0)
+    cone = ViewCone(slope=0.5, range_m=6.0, height_slope=1.0)
+    selector = GoalSelector(params, vm.grid, cone)
+    made: list[tuple[int, ...]] = []
+
+    def counted(view: ViewCone, eye: np.ndarray, target: np.ndarray, *args, **kwargs):
+        made.append(tuple(int(v) for v in target))
+        return visible_unexplored(view, eye, target, *args, **kwargs)
+
+    monkeypatch.setattr(goal_selection, "visible_unexplored", counted)
+    choice = selector.select(vm, np.array([x_m, 2.0, 1.0]), np.zeros(3), trav)
+    assert choice is not None and choice.viewpoint
+    assert tuple(choice.goal_voxel) == tuple(POCKET_FAR[1])
+    assert len(made) == estimates and selector.views_rejected == estimates - 1
+    if estimates == 2:
+        assert made[0] == tuple(POCKET_NEAR[1])
+    part = choice.partition
+    assert part.find(POCKET_NEAR[1]) != part.find(POCKET_FAR[1])
