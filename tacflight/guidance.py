@@ -171,6 +171,9 @@ class GuidanceCounters:
     mpc_reanchored: int = 0
     """Failed MPC solves rescued by a retry with the path's clock set back to the plan's start
     (``trajectory.clock_reanchor_lead_m``)."""
+    mpc_paused_iterates: int = 0
+    """MPC solves that flew OSQP's iterate checked at a pause, before it had converged
+    (``trajectory.osqp_check_iter``)."""
     mpc_recovery_solves: int = 0
     """MPC solves retried with ``trajectory.osqp_recovery_max_iter`` iterations (the vehicle at
     rest, the path about to be given up)."""
@@ -1133,6 +1136,7 @@ class Guidance:
         if sol is None:
             self.times.add("mpc_infeasible", spent)
         self.counters.mpc_corridor_retries = self.mpc.n_corridor_retries
+        self.counters.mpc_paused_iterates = self.mpc.n_paused_iterates
         if sol is None:
             self.counters.mpc_infeasible += 1
             self._infeasible_run += 1

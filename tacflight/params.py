@@ -108,6 +108,10 @@ MAX_OSQP_ITER = 1_000_000
 """Upper bound of ``trajectory.osqp_max_iter`` (OSQP takes a C int; a million iterations is
 already minutes of one solve)."""
 
+OSQP_RHO_INTERVAL = 50
+"""OSQP's ρ adaptation interval [iterations], set by the MPC (``adaptive_rho_interval``):
+``trajectory.osqp_check_iter`` must be a multiple of it."""
+
 
 # --------------------------------------------------------------------------------------------
 # Mapping and camera (paper II-A)
@@ -646,6 +650,25 @@ class TrajectoryParams:
     1e-3, 0.22 s with 4000 and 1e-4 (a soak running beside the latter). 1000 fails hard
     braking solves under a 0.3 s tracking lag that converge at 1,600-2,000 iterations. An
     iteration count, not OSQP's time limit, so lockstep missions stay reproducible."""
+    osqp_check_iter: int = 0
+    """Addition, off by default: a solve that OSQP has neither finished nor given up by this
+    many ADMM iterations is paused there, and its iterate re-simulated and checked exactly, as
+    the last iterate at ``osqp_max_iter`` is; if every constraint holds it is flown, otherwise
+    OSQP runs on from where it stopped (the same iterates as one uninterrupted solve, checked
+    again every this many iterations) up to the limit. The iterate passes the same check as
+    every solution but is not optimal: the 190 solves of the office's reckless mission that
+    took 1,000 iterations or more, replayed from their warm starts, 89 passed at 400
+    iterations, their cost a median 0.2 % below the best checked iterate's (within the check's
+    tolerance) and at most 2.9 % above it for nine in ten (8.1 % at 200 iterations); 69 had
+    not passed by 2,000. With 400, Table I's nine missions side by side spent 132 s in OSQP
+    against 170 s, the CPU time per simulated second 0.94 of before, failed solves 291 against
+    295, no collision; generated worlds 1-6, both presets, all covered and landed; but
+    generated world 7 (reckless), which the code without pauses covers (lowest clearance
+    0.279 m), collided at 67 s: three paused iterates in a row (400, 1,200, 800 iterations) on
+    a hard stretch, then seven failed solves in ten ticks (never three in a row, so no brake)
+    while the vehicle swung round at up to 1.34 m/s into an obstacle. It stays off until that
+    is understood. A multiple of OSQP's ρ adaptation interval, 50 (a pause elsewhere would
+    shift its schedule). 0: no pause, the check at the limit only. Default 0."""
     osqp_recovery_max_iter: int = 20000
     """OSQP's iteration limit for the guidance's recovery solve: when the MPC has failed
     several times in a row with the vehicle at rest (it holds, so a slow solve costs compute
@@ -740,6 +763,10 @@ class TrajectoryParams:
         check_positive(f"{p}.osqp_eps_abs", self.osqp_eps_abs)
         check_positive(f"{p}.osqp_eps_rel", self.osqp_eps_rel)
         _check_int(f"{p}.osqp_max_iter", self.osqp_max_iter, 1, MAX_OSQP_ITER)
+        _check_int(f"{p}.osqp_check_iter", self.osqp_check_iter, 0, MAX_OSQP_ITER)
+        if self.osqp_check_iter % OSQP_RHO_INTERVAL:
+            _fail(f"{p}.osqp_check_iter", f"must be a multiple of {OSQP_RHO_INTERVAL} (OSQP's ρ "
+                                          f"adaptation interval), got {self.osqp_check_iter}")
         _check_int(f"{p}.osqp_recovery_max_iter", self.osqp_recovery_max_iter, 1,
                    MAX_OSQP_ITER)
         check_nonnegative(f"{p}.weight_update_tolerance", self.weight_update_tolerance)

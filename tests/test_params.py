@@ -139,6 +139,7 @@ INT_BOUNDS = {
     "trajectory.corridor_directions": None,  # one of 6, 14, 18, 26
     "trajectory.osqp_max_iter": 1_000_000,
     "trajectory.osqp_recovery_max_iter": 1_000_000,
+    "trajectory.osqp_check_iter": 1_000_000,  # and a multiple of 50
     "guidance.max_goal_retries": 1000,
 }
 """Every integer field of :class:`Config` and its largest accepted value (None: a bound that

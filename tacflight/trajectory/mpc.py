@@ -110,7 +110,7 @@ import osqp
 import scipy.sparse as sp
 
 from tacflight.messages import Setpoint, quat_from_euler
-from tacflight.params import TrajectoryParams, VehicleParams
+from tacflight.params import OSQP_RHO_INTERVAL, TrajectoryParams, VehicleParams
 from tacflight.trajectory.corridor import (
     Corridor,
     CorridorError,
@@ -407,6 +407,15 @@ _STATUS_REASONS = {
     "OSQP_TIME_LIMIT_REACHED": "OSQP reached its time limit",
     "OSQP_NON_CVX": "the QP is not convex (check the weights)",
 }
+_PAUSED = (int(osqp.SolverStatus.OSQP_MAX_ITER_REACHED),
+           int(osqp.SolverStatus.OSQP_SOLVED_INACCURATE))
+"""OSQP's statuses at the end of a chunk of ``osqp_check_iter`` iterations short of the limit
+(inaccurate: the iterate met ten times the tolerances when the chunk ran out), from which the
+solve goes on if the iterate fails the check. An inaccurate certificate of infeasibility at a
+pause ends the solve as a failure, where one uninterrupted solve would have gone on: OSQP
+keeps no iterate after a certificate (it restarts from zeros). Replayed hard solves (1,000
+iterations or more) met one at 400 iterations in 190 (office, reckless) and 4 in 66 (hall,
+tactical)."""
 
 
 class TacticalMpc:
@@ -446,6 +455,10 @@ class TacticalMpc:
         """Solves attempted."""
         self.n_corridor_retries = 0
         """Solves retried with the corridors of a slower clock (``corridor_lag``)."""
+        self.n_paused_iterates = 0
+        """QP solves whose iterate was taken at a pause (``osqp_check_iter``), before OSQP
+        had converged or reached its limit."""
+        self._solver_max_iter = 0  # the iteration limit OSQP's settings hold
         self.last_osqp_s: float | None = None
         """OSQP's own run time [s] (setup or update, and solve, as OSQP reports it) of the
         last :meth:`plan`'s solves; None if it posed no QP."""
@@ -656,7 +669,9 @@ class TacticalMpc:
         α = 1.4 instead of OSQP's 1.6 (``tacflight bench mpc``, office tour, 2,841 solves:
         warm solves a median 10 iterations, mean 17.3, against 15 and 20.5 at 1.6; warehouse
         mean 15.6 against 17.8; a fresh setup takes 55 either way). ρ is OSQP's default at
-        setup; :meth:`plan` then carries it from solve to solve."""
+        setup; :meth:`plan` then carries it from solve to solve, and adapts it every
+        ``OSQP_RHO_INTERVAL`` iterations (stated: ``osqp_check_iter`` pauses at multiples of
+        it)."""
         return {
             "eps_abs": self.params.osqp_eps_abs,
             "eps_rel": self.params.osqp_eps_rel,
@@ -664,6 +679,7 @@ class TacticalMpc:
             "max_iter": self.params.osqp_max_iter,
             "check_termination": 5,
             "alpha": 1.4,
+            "adaptive_rho_interval": OSQP_RHO_INTERVAL,
             "polishing": False,
             "verbose": False,
             "warm_starting": True,
@@ -832,8 +848,8 @@ class TacticalMpc:
         push = push or self._solver is None
         if push:
             self.n_weight_updates += 1
-        res, rho_used = self._solve_qp(q, lo_b, hi_b, push, x_ws, y_ws, max_iter)
-        checked = self._check(res, x0, lo_b, hi_b)
+        res, rho_used, checked, n_iter = self._solve_qp(q, lo_b, hi_b, push, x_ws, y_ws, x0,
+                                                        max_iter)
         corridors_lagged = False
         if isinstance(checked, MpcInfeasible) and p.corridor_lag > 0.0:
             # The steps' corridors follow the path's clock; a vehicle that cannot keep up
@@ -845,10 +861,10 @@ class TacticalMpc:
             lo_l, hi_l = self._bounds(x0, lagged, lag_step, terminal, acc_end, at_end)
             if not (np.array_equal(lo_l, lo_b) and np.array_equal(hi_l, hi_b)):
                 self.n_corridor_retries += 1
-                retry, rho_retry = self._solve_qp(q, lo_l, hi_l, False, x_ws, y_ws, max_iter)
-                checked_retry = self._check(retry, x0, lo_l, hi_l)
+                retry, rho_retry, checked_retry, iter_retry = self._solve_qp(
+                    q, lo_l, hi_l, False, x_ws, y_ws, x0, max_iter)
                 if not isinstance(checked_retry, MpcInfeasible):
-                    res, rho_used, checked = retry, rho_retry, checked_retry
+                    res, rho_used, checked, n_iter = retry, rho_retry, checked_retry, iter_retry
                     corridors, step_corridor, lo_b, hi_b = lagged, lag_step, lo_l, hi_l
                     corridors_lagged = True
         self._last_qp = (q, lo_b, hi_b)
@@ -877,7 +893,7 @@ class TacticalMpc:
             step_corridor=step_corridor, progress_m=s0, terminal_point_m=terminal.copy(),
             terminal_accel_m_s2=acc_end, yaw_target_rad=float(yaw_f), barrier_weights=w_inv,
             offset=offset,
-            info=SolveInfo(status_name, int(info.iter), setup_time, update_time,
+            info=SolveInfo(status_name, n_iter, setup_time, update_time,
                            float(info.solve_time), warm, worst, bool(push), rho_used),
             model=self.model, vehicle=self.vehicle, corridors_lagged=corridors_lagged,
         )
@@ -996,17 +1012,30 @@ class TacticalMpc:
         return corridors, step_corridor
 
     def _solve_qp(self, q: np.ndarray, lo_b: np.ndarray, hi_b: np.ndarray, push: bool,
-                  x_ws: np.ndarray | None, y_ws: np.ndarray | None,
-                  max_iter: int | None = None) -> tuple[Any, float]:
+                  x_ws: np.ndarray | None, y_ws: np.ndarray | None, x0: np.ndarray,
+                  max_iter: int | None = None
+                  ) -> tuple[Any, float, tuple[np.ndarray, np.ndarray, float] | MpcInfeasible,
+                             int]:
         """One OSQP solve with this q, l, u (and the held weights if ``push``), warm-started
         from (``x_ws``, ``y_ws``) or from zeros, with OSQP's iteration limit ``max_iter`` for
-        this solve (None: ``osqp_max_iter``): OSQP's result and the ρ it started with (NaN if
-        unknown)."""
+        this solve (None: ``osqp_max_iter``), its result checked (:meth:`_check`, from the
+        initial state ``x0``): OSQP's last result, the ρ it started with (NaN if unknown),
+        the check's outcome, and the ADMM iterations in all.
+
+        With ``osqp_check_iter`` > 0, OSQP runs that many iterations at a time: a pause that
+        has not converged is checked, and flown if it passes; otherwise OSQP goes on from its
+        iterate (it keeps x, z, y between calls and warm starting is on, so the pauses, at
+        multiples of its ρ adaptation interval, give the iterates of one uninterrupted solve)
+        until it stops on its own or reaches the limit."""
+        limit = self.params.osqp_max_iter if max_iter is None else int(max_iter)
+        every = self.params.osqp_check_iter
+        chunk = limit if every <= 0 else min(every, limit)
         if self._solver is None:
             self._solver = osqp.OSQP()
             self._solver.setup(self._p_csc(), q, self._a_matrix, lo_b, hi_b,
                                **self.osqp_settings())
             self._rho = float(self._solver.settings.rho)
+            self._solver_max_iter = self.params.osqp_max_iter
         else:
             self._carry_rho()
             if push:
@@ -1018,17 +1047,25 @@ class TacticalMpc:
         else:
             self._solver.warm_start(x=np.zeros(self.n_vars), y=np.zeros(self.n_rows))
         rho_used = math.nan if self._rho is None else self._rho
-        if max_iter is not None:
-            self._solver.update_settings(max_iter=int(max_iter))
-        try:
+        n_iter = 0
+        while True:
+            if chunk != self._solver_max_iter:
+                self._solver.update_settings(max_iter=chunk)
+                self._solver_max_iter = chunk
             res = self._solver.solve(raise_error=False)
-        finally:
-            if max_iter is not None:
-                self._solver.update_settings(max_iter=self.params.osqp_max_iter)
-        self.last_osqp_s = (self.last_osqp_s or 0.0) + float(getattr(res.info, "run_time", 0.0))
-        if int(getattr(res.info, "rho_updates", 0)) > 0:
-            self._rho = None  # OSQP moved ρ itself, to a value it does not report
-        return res, rho_used
+            n_iter += int(res.info.iter)
+            self.last_osqp_s = ((self.last_osqp_s or 0.0)
+                                + float(getattr(res.info, "run_time", 0.0)))
+            if int(getattr(res.info, "rho_updates", 0)) > 0:
+                self._rho = None  # OSQP moved ρ itself, to a value it does not report
+            checked = self._check(res, x0, lo_b, hi_b)
+            paused = n_iter < limit and int(res.info.status_val) in _PAUSED
+            if not isinstance(checked, MpcInfeasible):
+                self.n_paused_iterates += int(paused)
+                return res, rho_used, checked, n_iter
+            if not paused:
+                return res, rho_used, checked, n_iter
+            chunk = min(every, limit - n_iter)
 
     def _check(self, res: Any, x0: np.ndarray, lo_b: np.ndarray, hi_b: np.ndarray
                ) -> tuple[np.ndarray, np.ndarray, float] | MpcInfeasible:

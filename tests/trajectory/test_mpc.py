@@ -384,7 +384,72 @@ def test_an_iteration_limit_for_one_solve_only() -> None:
         mpc.plan(0.0, chi0, path, 0.0, PointObstacles([]))
     sol = mpc.plan(0.0, chi0, path, 0.0, PointObstacles([]), max_iter=2000)
     assert 1 < sol.info.iterations <= 2000
-    assert mpc._solver is not None and mpc._solver.settings.max_iter == 1
+    mpc.reset()  # cold again: the next solve has the configured limit
+    with pytest.raises(MpcInfeasible, match="iteration limit"):
+        mpc.plan(0.0, chi0, path, 0.0, PointObstacles([]))
+
+
+def _unreachable_tolerances(**changes: int) -> TrajectoryParams:
+    """Tolerances OSQP cannot reach: every solve runs to its limit (or a pause)."""
+    return dataclasses.replace(TACTICAL, osqp_eps_abs=1e-12, osqp_eps_rel=1e-12, **changes)
+
+
+def test_a_solve_paused_and_gone_on_gives_the_iterates_of_one_uninterrupted_solve() -> None:
+    # Pauses every 100 iterations whose iterate is made to fail the check: OSQP goes on from
+    # where it stopped, and the result is bit for bit the uninterrupted solve's, whether OSQP
+    # converges on the way (the cold solve from a moving start) or runs to the limit.
+    path = WaypointPath(np.array([[0.0, 0.0, 1.2], [5.0, 0.0, 1.2]]))
+    for chi0 in (chi_from_kinematics([0, 0, 1.2], [0.5, 0.2, 0.0]),
+                 chi_from_kinematics([0, 0, 1.2])):
+        whole = TacticalMpc(_unreachable_tolerances(osqp_max_iter=300, osqp_check_iter=0),
+                            VEHICLE)
+        paused = TacticalMpc(_unreachable_tolerances(osqp_max_iter=300, osqp_check_iter=100),
+                             VEHICLE)
+        checks: list[int] = []
+        real_check = paused._check
+
+        def failing_pauses(res, *args, real_check=real_check, checks=checks):
+            checks.append(int(res.info.iter))
+            if (sum(checks) < 300
+                    and res.info.status in ("maximum iterations reached", "solved inaccurate")):
+                return MpcInfeasible("made to fail", "test")
+            return real_check(res, *args)
+
+        paused._check = failing_pauses  # type: ignore[method-assign]
+        for t in (0.0, 0.1):  # a cold solve, then a warm one
+            a = whole.plan(t, chi0, path, 0.0, PointObstacles([]))
+            checks.clear()
+            b = paused.plan(t, chi0, path, 0.0, PointObstacles([]))
+            assert sum(checks) == b.info.iterations == a.info.iterations
+            assert a.info.status == b.info.status
+            np.testing.assert_array_equal(a.states, b.states)
+            np.testing.assert_array_equal(a.inputs, b.inputs)
+            if a.info.iterations > 100:
+                assert checks[0] == 100 and len(checks) >= 2
+
+
+def test_a_paused_iterate_that_checks_out_is_flown() -> None:
+    # With unreachable tolerances and a pause at 100 iterations the solve stops there: the
+    # iterate keeps every constraint (it passed the check) and is near the converged plan
+    # (2 cm apart at the horizon's end).
+    path = WaypointPath(np.array([[0.0, 0.0, 1.2], [5.0, 0.0, 1.2]]))
+    chi0 = chi_from_kinematics([0, 0, 1.2])
+    mpc = TacticalMpc(_unreachable_tolerances(osqp_check_iter=100), VEHICLE)
+    sol = mpc.plan(0.0, chi0, path, 0.0, PointObstacles([]))
+    assert sol.info.iterations == 100
+    assert sol.info.status in ("OSQP_MAX_ITER_REACHED", "OSQP_SOLVED_INACCURATE")
+    reference = TacticalMpc(TACTICAL, VEHICLE).plan(0.0, chi0, path, 0.0, PointObstacles([]))
+    np.testing.assert_allclose(sol.states[:, POS], reference.states[:, POS], atol=0.05)
+    # Off (0), the same solve runs to the limit.
+    whole = TacticalMpc(_unreachable_tolerances(osqp_check_iter=0, osqp_max_iter=600),
+                        VEHICLE).plan(0.0, chi0, path, 0.0, PointObstacles([]))
+    assert whole.info.iterations == 600
+
+
+@pytest.mark.parametrize("value", [30, -50, 410])
+def test_the_check_interval_is_a_multiple_of_the_rho_interval(value: int) -> None:
+    with pytest.raises(ValueError, match="osqp_check_iter"):
+        dataclasses.replace(TACTICAL, osqp_check_iter=value)
 
 
 def test_path_through_an_obstacle_raises_mpc_infeasible() -> None:
