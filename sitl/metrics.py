@@ -9,7 +9,8 @@
   (walls, ceiling, boxes; the floor is always ~1.2 m below at flight height and would mask the
   shelter-seeking), over the track samples from take-off to coverage. The track must be
   sampled at fixed time steps (the mission records it so), so these are time averages.
-* ``min_clearance_m``: the least such distance over the whole track (take-off to touchdown).
+* ``min_clearance_m``: the least such distance over the whole track (take-off to touchdown);
+  ``min_clearance_time_s`` the sample's time (the first, if tied; None without a track).
 * ``free_space_obstacle_distance_m`` (:func:`free_space_distance_m`): the same distance
   averaged over the world's free space at flight height, what a vehicle that spent equal time
   everywhere it can fly at that height would score. A property of the world, not of a flight:
@@ -125,7 +126,7 @@ def coverage_counts(world: World, explored: np.ndarray, grid: object) -> tuple[i
 
 def mission_metrics(world: World, track: Track, *, explored_observable: int, observable: int,
                     voxel_size_m: float, t_takeoff_s: float, t_covered_s: float | None,
-                    t_end_s: float) -> dict[str, float | int]:
+                    t_end_s: float) -> dict[str, float | int | None]:
     """The Table I figures (module docstring) of one mission.
 
     ``track``: the whole flight, fixed time steps. ``explored_observable``/``observable``:
@@ -147,6 +148,8 @@ def mission_metrics(world: World, track: Track, *, explored_observable: int, obs
         "coverage": explored_observable / max(1, observable),
         "covered_volume_m3": explored_observable * vol,
         "min_clearance_m": float(dist_all.min()) if dist_all.size else math.inf,
+        "min_clearance_time_s": float(whole.times_s[int(np.argmin(dist_all))])
+        if dist_all.size else None,
         "mean_obstacle_distance_m": float(dist.mean()) if dist.size else math.nan,
         "std_obstacle_distance_m": float(dist.std()) if dist.size else math.nan,
         "distance_m": path_length_m(mission.positions_enu_m),

@@ -121,6 +121,7 @@ def run_mission(
     coverage_at_views: float | None = None  # when the first viewpoint goal was chosen
     reached: dict[str, float] = {}  # coverage mark -> sim time it was first reached [s]
     setpoint = None
+    tracking_errors: list[float] = []  # |position - setpoint position| in flight [m]
     sim_times = StageTimes()
     clock = time.perf_counter
     k = 0
@@ -144,6 +145,10 @@ def run_mission(
             times.append(t)
             positions.append(state.position_enu_m.copy())
             phases.append(guidance.phase.value)
+            if (setpoint is not None and not quad.landed
+                    and guidance.phase in (Phase.EXPLORE, Phase.HOLD, Phase.RETURN)):
+                tracking_errors.append(float(np.linalg.norm(
+                    state.position_enu_m - setpoint.position_enu_m)))
         if "views" in guidance.events and coverage_at_views is None:
             coverage_at_views = int(np.count_nonzero(observable & guidance.map.explored)) / max(
                 1, n_observable)
@@ -221,6 +226,7 @@ def run_mission(
             {"time_s": float(e.time_s), "position_enu_m": [float(v) for v in e.position_enu_m],
              "kind": e.kind, "distance_m": float(e.distance_m), "speed_m_s": float(e.speed_m_s)}
             for e in quad.collision_log],
+        "tracking_error_m": _spread(tracking_errors),
         "landed": bool(quad.landed and guidance.phase is Phase.DONE),
         "landing_error_m": float(np.linalg.norm(quad.position_enu_m[:2] - home[:2])),
         "sim_time_s": t_end,
@@ -234,6 +240,15 @@ def run_mission(
         "goal_selection": _goal_figures(guidance.goals),
     })
     return MissionResult(figures, track, guidance, phases)
+
+
+def _spread(values: list[float]) -> dict[str, float | None]:
+    """Median, 99th percentile and largest of ``values`` (None each if there are none)."""
+    if not values:
+        return {"p50": None, "p99": None, "max": None}
+    a = np.asarray(values)
+    return {"p50": float(np.median(a)), "p99": float(np.percentile(a, 99)),
+            "max": float(a.max())}
 
 
 def _goal_figures(goals: Any) -> dict[str, int]:

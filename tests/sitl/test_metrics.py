@@ -45,7 +45,15 @@ def test_metrics_of_a_straight_line_and_back() -> None:
     assert f["mean_obstacle_distance_m"] == pytest.approx(d.mean())
     assert f["std_obstacle_distance_m"] == pytest.approx(d.std())
     assert f["min_clearance_m"] == pytest.approx(1.0)
+    assert f["min_clearance_time_s"] == pytest.approx(0.0)  # x = 1 at the start (and end)
     assert f["heading_reversals"] == 0  # the reversal is after coverage
+    # Stopped 0.4 m short of the far wall and back: the nearest point is there, at t = 8.
+    x2 = np.where(t <= 8.0, 1.5 + 0.9 * t, 8.7 - 0.9 * (t - 8.0))
+    pos2 = np.stack([x2, np.full_like(t, 2.0), np.full_like(t, 1.2)], axis=-1)
+    f2 = mission_metrics(world, Track(t, pos2), explored_observable=800, observable=1000,
+                         voxel_size_m=0.2, t_takeoff_s=0.0, t_covered_s=8.0, t_end_s=16.0)
+    assert f2["min_clearance_m"] == pytest.approx(10.0 - 8.7)
+    assert f2["min_clearance_time_s"] == pytest.approx(8.0)
 
 
 def test_heading_reversals_and_length() -> None:

@@ -23,6 +23,12 @@ def test_test_room_mission_covers_without_collision_and_lands() -> None:
     assert f["coverage"] >= 0.97
     assert 0 < f["mission_time_s"] < f["total_time_s"]
     assert f["min_clearance_m"] > 0.25
+    assert 0.0 <= f["min_clearance_time_s"] <= f["sim_time_s"]
+    # The vehicle follows its setpoints closely: 1.4 cm typically here, 9 cm at worst (without
+    # the tracker's horizontal acceleration feed-forward: 3.9 cm, and it collides).
+    err = f["tracking_error_m"]
+    assert 0.0 < err["p50"] <= err["p99"] <= err["max"] < 0.2, err
+    assert err["p50"] < 0.03, err
     # The coverage marks, in order, each reached no later than the next and than coverage.
     marks = f["coverage_times_s"]
     assert list(marks) == ["0.50", "0.90", "0.95", "0.97"][:len(marks)]
