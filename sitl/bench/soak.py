@@ -11,9 +11,11 @@ returns the figures. A mission passes when it ends ``covered`` with coverage of 
 ``tacflight sim --world FILE --preset PRESET`` replays.
 
 Figures: ``missions``, ``passed``, ``failed``, ``min_coverage``, ``mean_coverage``,
-``collisions`` (total), ``sim_time_s`` and ``wall_s`` (totals), ``runs`` (one row per mission,
-with the guidance's ``counters`` of the mission JSON: MPC failures, re-entries, goals, …, for
-telling which missions a change touched) and ``failures`` (world seed, preset, reason, file).
+``collisions`` (total), ``lowest_clearance_m`` (the least ``min_clearance_m`` of the runs;
+``planning.vehicle_radius_m`` is 0.25 m by default), ``sim_time_s`` and ``wall_s`` (totals),
+``runs`` (one row per mission, with ``min_clearance_time_s``, ``tracking_error_m`` and the
+guidance's ``counters`` of the mission JSON: MPC failures, re-entries, goals, …, for telling
+which missions a change touched) and ``failures`` (world seed, preset, reason, file).
 
 Bad input (``--bad-inputs N``, default 2000 of each kind, 0 skips): seeded mutations (flipped
 bytes, truncations, extensions, random bytes) of valid depth frames (the daemon's decoder), of
@@ -238,6 +240,8 @@ def run_soak(n_worlds: int, presets: Sequence[str] = DEFAULT_PRESETS, seed: int 
                 "terminated": f["terminated"], "coverage": f["coverage"],
                 "coverage_at_mission_end": f["coverage_at_mission_end"],
                 "collisions": f["collisions"], "min_clearance_m": f["min_clearance_m"],
+                "min_clearance_time_s": f["min_clearance_time_s"],
+                "tracking_error_m": f["tracking_error_m"],
                 "mission_time_s": f["mission_time_s"], "sim_time_s": f["sim_time_s"],
                 "landed": f["landed"], "wall_s": f["wall_s"],
                 "passed": reason is None, "reason": reason,
@@ -265,6 +269,7 @@ def run_soak(n_worlds: int, presets: Sequence[str] = DEFAULT_PRESETS, seed: int 
         "failed": len(failures),
         "min_coverage": min(coverages), "mean_coverage": sum(coverages) / len(coverages),
         "collisions": sum(r["collisions"] for r in runs),
+        "lowest_clearance_m": min(r["min_clearance_m"] for r in runs),
         "sim_time_s": sum(r["sim_time_s"] for r in runs),
         "wall_s": time.perf_counter() - wall0,
         "failures": failures, "runs": runs,
@@ -275,7 +280,8 @@ _COLUMNS: tuple[tuple[str, str, str], ...] = (
     ("world", "world", "{}"), ("seed", "world_seed", "{}"), ("size [m]", "extent_m", ""),
     ("boxes", "boxes", "{}"), ("preset", "preset", "{}"), ("ended", "terminated", "{}"),
     ("coverage", "coverage", "{:.3f}"), ("collisions", "collisions", "{}"),
-    ("min clearance [m]", "min_clearance_m", "{:.2f}"),
+    ("min clearance [m]", "min_clearance_m", "{:.3f}"),
+    ("at [s]", "min_clearance_time_s", "{:.1f}"), ("track. err. p99 [m]", "tracking_error_m", ""),
     ("mission [s]", "mission_time_s", "{:.1f}"), ("sim [s]", "sim_time_s", "{:.1f}"),
     ("wall [s]", "wall_s", "{:.1f}"), ("pass", "passed", ""),
 )
@@ -291,6 +297,9 @@ def soak_markdown(result: dict[str, Any]) -> str:
             value = row[key]
             if key == "extent_m":
                 cells.append(" x ".join(f"{v:g}" for v in value))
+            elif key == "tracking_error_m":
+                p99 = value["p99"]
+                cells.append("–" if p99 is None else f"{p99:.3f}")
             elif key == "passed":
                 cells.append("yes" if value else f"**no**: {row['reason']}")
             else:
@@ -300,7 +309,8 @@ def soak_markdown(result: dict[str, Any]) -> str:
     lines.append(f"{result['passed']}/{result['missions']} missions passed (coverage >= "
                  f"{result['min_coverage_required']}, no collision); min coverage "
                  f"{result['min_coverage']:.3f}, mean {result['mean_coverage']:.3f}; "
-                 f"{result['collisions']} collision(s); {result['sim_time_s']:.0f} s sim in "
+                 f"{result['collisions']} collision(s); lowest clearance "
+                 f"{result['lowest_clearance_m']:.3f} m; {result['sim_time_s']:.0f} s sim in "
                  f"{result['wall_s']:.0f} s wall.")
     if "bad_inputs" in result:
         lines += ["", "| bad input | tried | rejected | intact | altered | crashed |",

@@ -218,12 +218,16 @@ def test_soak_records_a_cut_short_mission_as_a_replayable_failure(tmp_path: Path
     assert {"coverage_times_s", "views_from_s", "coverage_at_views", "goal_selection"} <= set(row)
     assert "landed_away" in row["counters"] and "viewpoint_goals" in row["goal_selection"]
     assert set(row["coverage_times_s"]) <= {"0.50", "0.90", "0.95", "0.97"}
+    assert result["lowest_clearance_m"] == row["min_clearance_m"]
+    assert 0.0 <= row["min_clearance_time_s"] <= row["sim_time_s"]
+    assert set(row["tracking_error_m"]) == {"p50", "p99", "max"}
     failure = result["failures"][0]
     assert failure["reason"].startswith("terminated timeout")
     assert load_world(failure["file"]).boxes == generate_world(7, size="small").boxes
     table = soak_markdown(result)
     assert table.startswith("| world | seed |") and "**no**: terminated timeout" in table
     assert "0/1 missions passed" in table and "replay: tacflight sim --world" in table
+    assert f"lowest clearance {row['min_clearance_m']:.3f} m" in table
     import json
     json.dumps(result)
     with pytest.raises(ValueError, match="n_worlds"):
