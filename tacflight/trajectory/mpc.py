@@ -215,14 +215,16 @@ class MpcInfeasible(RuntimeError):
 
 @dataclass(frozen=True)
 class SolveInfo:
-    """How OSQP did. ``status``: OSQP's status name. ``iterations``: ADMM iterations.
+    """How OSQP did. ``status``: OSQP's status name. ``iterations``: ADMM iterations (over all
+    the calls of a paused solve, ``osqp_check_iter``).
     ``setup_time_s``, ``update_time_s``, ``solve_time_s``: OSQP's own timings [s] (setup only on
     the first solve, update on the others, including the refactorizations for new weights or a
-    new ρ). ``warm_started``: whether the previous
-    solution seeded it. ``max_row_violation``: the largest constraint breach of the
-    re-simulated solution (SI units). ``weights_updated``: whether new weights went to OSQP
-    (which then refactored its KKT matrix). ``rho``: the ADMM step size ρ the solve started
-    with (NaN if OSQP's own adaptation had moved it to a value it does not report)."""
+    new ρ; of a paused solve's last call only: :attr:`TacticalMpc.last_osqp_s` has them all).
+    ``warm_started``: whether the previous solution seeded it. ``max_row_violation``: the
+    largest constraint breach of the re-simulated solution (SI units). ``weights_updated``:
+    whether new weights went to OSQP (which then refactored its KKT matrix). ``rho``: the
+    ADMM step size ρ the solve started with (NaN if OSQP's own adaptation had moved it to a
+    value it does not report)."""
 
     status: str
     iterations: int
