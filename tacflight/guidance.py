@@ -24,11 +24,12 @@ Phases (:class:`Phase`): ``TAKEOFF`` (climb to the home point, then turn on the 
 point), ``LAND`` (descend until the vertical speed stays near 0), ``DONE``; ``HOLD`` while the
 MPC has no solution.
 
-Typed failures and their fallbacks (DESIGN.md, principle 6): ``MpcInfeasible`` -> hold the
-current position (and, after three in a row, a new path from where the vehicle is);
-``GoalUnreachable`` -> a new goal; ``PlanTimeout`` -> keep the last path (the search resumes
-next tick); ``StartOccupied`` -> keep the last path. Every fallback has a counter in
-:class:`GuidanceCounters`.
+Typed failures and their fallbacks (DESIGN.md, principle 6): ``MpcInfeasible`` -> fly on
+along the last plan while it lasts, and once ``guidance.mpc_failures_to_hold`` of the last
+``guidance.mpc_failure_window`` solves have failed, brake, hold and plan a new path from where
+the vehicle is; ``GoalUnreachable`` -> a new goal; ``PlanTimeout`` -> keep the last path (the
+search resumes next tick); ``StartOccupied`` -> keep the last path. Every fallback has a
+counter in :class:`GuidanceCounters`.
 
 The goal source is Algorithm 1 (:class:`~tacflight.exploration.GoalSelector`) by default;
 any object with its ``select``/``goal_detected`` interface works, e.g. the nearest-frontier
@@ -39,6 +40,7 @@ baseline :class:`~tacflight.exploration.frontier.FrontierSelector`.
 
 from __future__ import annotations
 
+import collections
 import copy
 import enum
 import math
@@ -72,9 +74,6 @@ from tacflight.trajectory.flatness import GRAVITY_M_S2
 
 MAP_FORMAT_VERSION = 1
 """Version of the ``.npz`` map format written by :func:`save_map`."""
-
-_MAX_INFEASIBLE_IN_A_ROW = 3
-"""MPC failures in a row after which the path is replanned from where the vehicle is."""
 
 RECOVERY_SPEED_M_S = 0.1
 """The last solve before a path is given up gets ``trajectory.osqp_recovery_max_iter``
@@ -163,8 +162,9 @@ class GuidanceCounters:
     creeps: int = 0
     """Paths crept along into unseen space (held again after a look-around)."""
     mpc_kept_last: int = 0
-    """MPC ticks that flew on along the last solution after ``MpcInfeasible`` (at most
-    two in a row; the third holds and replans)."""
+    """MPC ticks that flew on along the last solution after ``MpcInfeasible`` (until
+    ``guidance.mpc_failures_to_hold`` of the last ``guidance.mpc_failure_window`` solves have
+    failed: that one holds and replans)."""
     mpc_corridor_retries: int = 0
     """MPC solves retried with the corridors of a slower clock
     (``trajectory.corridor_lag``)."""
@@ -269,7 +269,9 @@ class Guidance:
         self._pred: np.ndarray | None = None  # the last solution's state at the next tick
         self._pred_t = -math.inf  # ... whose time this is
         self._setpoints: list[Setpoint] = []
-        self._infeasible_run = 0
+        # The last ``guidance.mpc_failure_window`` MPC outcomes (True: the solve failed).
+        self._mpc_failed: collections.deque[bool] = collections.deque(
+            maxlen=self.params.mpc_failure_window)
         self._stalled_since: float | None = None
         self._look: dict[str, float] = {}  # a look-around in progress (stall, first resort)
         self._looked_at: np.ndarray | None = None  # where the last look-around was
@@ -1123,7 +1125,8 @@ class Guidance:
                 limit = blind if limit is None else min(limit, blind)
         t0 = time.perf_counter()
         sol = self._solve(t, chi0, limit)
-        if (sol is None and self._infeasible_run + 1 >= _MAX_INFEASIBLE_IN_A_ROW
+        limit_failures = self.params.mpc_failures_to_hold
+        if (sol is None and self._failures_with_this_one() >= limit_failures
                 and float(np.linalg.norm(state.vel_enu_m_s)) < RECOVERY_SPEED_M_S):
             # The path is about to be given up, and the vehicle holds at rest: a hard QP
             # (feasible, but slow to converge: a start just outside a corridor face) gets one
@@ -1137,12 +1140,13 @@ class Guidance:
             self.times.add("mpc_infeasible", spent)
         self.counters.mpc_corridor_retries = self.mpc.n_corridor_retries
         self.counters.mpc_paused_iterates = self.mpc.n_paused_iterates
+        self._mpc_failed.append(sol is None)
         if sol is None:
             self.counters.mpc_infeasible += 1
-            self._infeasible_run += 1
+            failures = sum(self._mpc_failed)
             prev = self.solution
             if (prev is not None and self._setpoints and self._phase_flying()
-                    and self._infeasible_run < _MAX_INFEASIBLE_IN_A_ROW
+                    and failures < limit_failures
                     and t + self._period <= prev.end_s + 1e-9):
                 # The last solution was feasible (corridors, limits, short of unseen space):
                 # fly on along it while the next ticks retry. Braking at once from a vehicle
@@ -1157,12 +1161,11 @@ class Guidance:
                 return
             self._pred = None
             self._hold(t, state)
-            if self._infeasible_run >= _MAX_INFEASIBLE_IN_A_ROW:
-                self._infeasible_run = 0
+            if failures >= limit_failures:
+                self._mpc_failed.clear()
                 self._clear_path()
                 self._replan_now = True
             return
-        self._infeasible_run = 0
         self.counters.mpc_solves += 1
         if self._follower.limited:
             self.counters.unseen_holds += 1
@@ -1180,6 +1183,12 @@ class Guidance:
                                         duration_s=self._period + 1e-9)
         self._pred = sol.state_at(t + self._period)
         self._pred_t = t + self._period
+
+    def _failures_with_this_one(self) -> int:
+        """The failures among the last ``guidance.mpc_failure_window`` solves if the one just
+        made failed (before it is recorded)."""
+        kept = self.params.mpc_failure_window - 1
+        return 1 + (sum(list(self._mpc_failed)[-kept:]) if kept else 0)
 
     def _solve(self, t: float, chi0: np.ndarray, limit: float | None,
                max_iter: int | None = None) -> MpcSolution | None:

@@ -94,6 +94,9 @@ MAX_ATTEMPTS = 1000
 """Upper bound of the retry and attempt counts (``exploration.max_stalled_attempts``,
 ``guidance.max_goal_retries``)."""
 
+MAX_MPC_FAILURE_WINDOW = 100
+"""Upper bound of ``guidance.mpc_failures_to_hold`` and ``guidance.mpc_failure_window``."""
+
 MAX_STEPS_PER_STRIDE = 1000
 """Upper bound of ``trajectory.steps_per_stride``."""
 
@@ -670,9 +673,9 @@ class TrajectoryParams:
     is understood. A multiple of OSQP's ρ adaptation interval, 50 (a pause elsewhere would
     shift its schedule). 0: no pause, the check at the limit only. Default 0."""
     osqp_recovery_max_iter: int = 20000
-    """OSQP's iteration limit for the guidance's recovery solve: when the MPC has failed
-    several times in a row with the vehicle at rest (it holds, so a slow solve costs compute
-    only), the last try gets this many iterations before the path is given up. Generated
+    """OSQP's iteration limit for the guidance's recovery solve: when a failed solve would give
+    the path up (``guidance.mpc_failures_to_hold``) with the vehicle at rest (it holds, so a
+    slow solve costs compute only), that last try gets this many iterations first. Generated
     world 5 (reckless, max_tie_fraction 0.25) hovered from 392 s to the 1,800 s timeout 0.59 m
     above the floor: every solve ended at 2,000 iterations with a first-stride corridor face
     broken by 3 cm, and every replan gave the same path; the QP was feasible and OSQP solved it
@@ -952,6 +955,16 @@ class GuidanceParams:
     1.8 m/s); with 0.15 the tracker's 0.1-0.15 m lag in turns (PX4's default gains) went
     unseen until the vehicle was already inside the collision radius (soak: worlds 7, 10, 11,
     14, 15, contacts after the MPC could no longer start there). 0.08: soak 40 of 40."""
+    mpc_failures_to_hold: int = 3
+    """A failed MPC solve is flown past on the last plan (its remaining part) until this many
+    of the last ``mpc_failure_window`` solves have failed; then the vehicle brakes, holds and
+    the path is replanned from where it is. Integer in [1, 100]. Default 3."""
+    mpc_failure_window: int = 5
+    """The solves (MPC ticks) over which ``mpc_failures_to_hold`` failures are counted;
+    equal to it: failures in a row. Integer in [``mpc_failures_to_hold``, 100]. Default 5:
+    with failures in a row (3 of 3) a run of failed solves that alternate with successes
+    never braked (generated world 7, reckless, with ``trajectory.osqp_check_iter`` 400: seven
+    failures in ten ticks, the vehicle 0.11 m off its setpoint into an obstacle)."""
 
     flight_floor_below_home_m: float = 0.7
     """The planner keeps to a band of heights: voxels whose centre lies more than this [m]
@@ -1040,6 +1053,14 @@ class GuidanceParams:
         check_nonnegative(f"{p}.initial_scan_rad", self.initial_scan_rad)
         check_nonnegative(f"{p}.planning_margin_m", self.planning_margin_m)
         _check_int(f"{p}.max_goal_retries", self.max_goal_retries, 1, MAX_ATTEMPTS)
+        _check_int(f"{p}.mpc_failures_to_hold", self.mpc_failures_to_hold, 1,
+                   MAX_MPC_FAILURE_WINDOW)
+        _check_int(f"{p}.mpc_failure_window", self.mpc_failure_window, 1,
+                   MAX_MPC_FAILURE_WINDOW)
+        if self.mpc_failure_window < self.mpc_failures_to_hold:
+            _fail(f"{p}.mpc_failure_window",
+                  f"must be >= {p}.mpc_failures_to_hold ({self.mpc_failures_to_hold}), "
+                  f"got {self.mpc_failure_window}")
         check_range(f"{p}.view_fov_fraction", self.view_fov_fraction, 0.0, 1.0, lo_open=True)
         for flag in ("unseen_above_band_is_obstacle", "stop_short_of_unseen",
                      "stop_short_of_unseen_beside", "view_goals", "cover_in_band_only"):

@@ -173,6 +173,46 @@ def test_mpc_infeasible_brakes_to_a_stop_and_holds(monkeypatch: pytest.MonkeyPat
     np.testing.assert_allclose(sp.vel_enu_m_s, 0.0)
 
 
+@pytest.mark.parametrize("window", [3, 5])
+def test_failures_that_alternate_with_successes_brake_within_the_window(
+        monkeypatch: pytest.MonkeyPatch, window: int) -> None:
+    # Failed solves between successful ones (fail, solve, fail, solve, fail): each failure
+    # flies on along the last plan until guidance.mpc_failures_to_hold (3) of the last
+    # guidance.mpc_failure_window solves have failed. With a window of 5 the third failure
+    # holds (brakes) and gives up the path; with 3 (failures in a row) it never does.
+    cfg = _tactical(mpc_failure_window=window)
+    g = Guidance(cfg, BOUNDS, HOME, goal_source=_FixedGoals([np.array([4.0, 2.0, 1.2])]))
+    t = _fly_to_explore(g)
+    g.step(t, _state(t, HOME))
+    assert g.solution is not None
+    real_plan = g.mpc.plan
+    tick = [0]
+
+    def odd_ticks_fail(*args: object, **kwargs: object) -> object:
+        if tick[0] % 2 == 1:
+            raise MpcInfeasible("test")
+        return real_plan(*args, **kwargs)  # type: ignore[arg-type]
+
+    monkeypatch.setattr(g.mpc, "plan", odd_ticks_fail)
+    period = cfg.trajectory.replan_period_s
+    phases = []
+    for k in range(1, 6):
+        tick[0] = k
+        tk = t + k * period
+        assert g.solution is not None
+        g.step(tk, _state(tk, g.solution.state_at(tk)[0:3]))
+        phases.append(g.phase)
+    assert g.counters.mpc_infeasible == 3
+    # The one that gives the path up gets the patient retry at rest (it fails too).
+    assert g.counters.mpc_recovery_solves == (1 if window == 5 else 0)
+    if window == 5:
+        assert g.counters.mpc_kept_last == 2
+        assert phases[-1] is Phase.HOLD and Phase.HOLD not in phases[:-1]
+    else:
+        assert g.counters.mpc_kept_last == 3
+        assert Phase.HOLD not in phases
+
+
 def test_braking_profile_stops_where_v2_over_2a_puts_it() -> None:
     cfg = load_config("tactical-greedy")
     p0, v0, a = np.array([1.0, 2.0, 1.2]), np.array([0.6, -0.8, 0.0]), 2.0  # 1 m/s

@@ -61,6 +61,9 @@ def test_loads_values_and_converts_ints_to_floats(tmp_path: Path) -> None:
         ("[exploration]\nmax_tie_fraction = 0\n", "exploration.max_tie_fraction"),
         ("[exploration]\nmax_tie_voxels = -1\n", "exploration.max_tie_voxels"),
         ("[exploration]\nmax_tie_voxels = 2.5\n", "exploration.max_tie_voxels"),
+        ("[guidance]\nmpc_failure_window = 2\n", "guidance.mpc_failure_window"),
+        ("[guidance]\nmpc_failures_to_hold = 6\n", "guidance.mpc_failure_window"),
+        ("[guidance]\nmpc_failures_to_hold = 0\n", "guidance.mpc_failures_to_hold"),
     ],
 )
 def test_bad_field_fails_with_its_name(tmp_path: Path, text: str, field: str) -> None:
@@ -141,6 +144,8 @@ INT_BOUNDS = {
     "trajectory.osqp_recovery_max_iter": 1_000_000,
     "trajectory.osqp_check_iter": 1_000_000,  # and a multiple of 50
     "guidance.max_goal_retries": 1000,
+    "guidance.mpc_failures_to_hold": None,  # <= mpc_failure_window (5 by default), <= 100
+    "guidance.mpc_failure_window": 100,  # and >= mpc_failures_to_hold
 }
 """Every integer field of :class:`Config` and its largest accepted value (None: a bound that
 depends on other fields, or a set of values)."""

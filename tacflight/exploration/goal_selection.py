@@ -86,8 +86,8 @@ partition may never reach μ1. Each goal is an *attempt* on its partition; an at
 a new goal is selected (the goal voxel was mapped, the goal became unreachable, or the caller
 gave up on it). An attempt that added fewer than ``min_progress_voxels`` explored voxels to its
 partition is *stalled* if the vehicle reached the goal point (within ``ARRIVED_M``), and
-*missed* if not: the path was dropped on the way (the MPC infeasible three times in a row, the
-goal found unreachable or timed out), which says nothing about what can be seen from there.
+*missed* if not: the path was dropped on the way (too many failed MPC solves, the goal found
+unreachable or timed out), which says nothing about what can be seen from there.
 Measured on generated world 8 (reckless): 21 of 29 viewpoint attempts that gained nothing ended
 3-19 m from their viewpoint, eleven of them in a row within 3 s while the MPC could not start
 from where the vehicle hovered, and each retired its partition. A box is retired after
