@@ -27,6 +27,9 @@ from tacflight.trajectory.mpc import _brake_axis
 VEHICLE = VehicleParams()
 TACTICAL = load_config("trajectory/tactical").trajectory
 RECKLESS = load_config("trajectory/reckless").trajectory
+TACTICAL_R05 = dataclasses.replace(TACTICAL, collision_radius_m=0.5)
+"""The tactical preset with the 0.5 m collision radius that the walls, doors and starts of the
+corridor-start and door tests are drawn for (the preset's own is 0.55 m)."""
 
 
 def corridor_map(length_m: float = 16.0, width_m: float = 2.8, height_m: float = 4.0
@@ -309,12 +312,13 @@ def lag_excess(sol, lag_s: float, window: int) -> float:
 
 
 def test_tracking_lag_keeps_where_the_autopilot_will_be_in_the_corridor() -> None:
-    # Straight at a wall 3.1 m ahead; the path ends 0.6 m short of it. An autopilot that
-    # follows a velocity change τ late runs on τ Δv toward the wall while the vehicle brakes:
-    # with τ = 0.3 s every plan keeps that point in its corridor (it brakes earlier); the
-    # paper's constraint alone lets it run past the corridor's face.
+    # Straight at a wall 3.15 m ahead; the path ends 0.1 m outside the collision radius
+    # (0.55 m) of it. An autopilot that follows a velocity change τ late runs on τ Δv toward
+    # the wall while the vehicle brakes: with τ = 0.3 s every plan keeps that point in its
+    # corridor (it brakes earlier); the paper's constraint alone lets it run past the
+    # corridor's face.
     path = WaypointPath(np.array([[0.0, 0.0, 1.2], [2.5, 0.0, 1.2]]))
-    wall = wall_ahead()
+    wall = wall_ahead(2.5 + RECKLESS.collision_radius_m + 0.1)
     lagged = dataclasses.replace(RECKLESS, tracking_lag_s=0.3)
     mpc, sols = fly(lagged, path, wall, 6.0)
     k = mpc.lag_window_steps
@@ -622,12 +626,12 @@ def test_a_start_just_outside_the_corridor_widens_that_face_over_the_first_strid
     wall = wall_ahead(1.0)
     path = WaypointPath(np.array([[0.4, 0.0, 1.2], [-3.0, 0.0, 1.2]]))
     chi0 = chi_from_kinematics([0.56, 0.0, 1.2], yaw_rad=math.pi)
-    hard = dataclasses.replace(TACTICAL, corridor_start_tolerance_m=0.0)
+    hard = dataclasses.replace(TACTICAL_R05, corridor_start_tolerance_m=0.0)
     with pytest.raises(MpcInfeasible):
         TacticalMpc(hard, VEHICLE).plan(0.0, chi0, path, 0.0, wall)
-    sol = TacticalMpc(TACTICAL, VEHICLE).plan(0.0, chi0, path, 0.0, wall)
+    sol = TacticalMpc(TACTICAL_R05, VEHICLE).plan(0.0, chi0, path, 0.0, wall)
     x = sol.states[:, 0]
-    n_t = TACTICAL.steps_per_stride
+    n_t = TACTICAL_R05.steps_per_stride
     assert x[1 : n_t + 1].max() <= 0.56 + 0.01  # never farther out than it started
     assert x[n_t + 1 :].max() <= 0.5 + 0.01  # from the second stride the corridor holds
 
@@ -637,7 +641,7 @@ def test_a_start_farther_outside_than_the_tolerance_stays_infeasible() -> None:
     path = WaypointPath(np.array([[0.4, 0.0, 1.2], [-3.0, 0.0, 1.2]]))
     chi0 = chi_from_kinematics([0.8, 0.0, 1.2], yaw_rad=math.pi)
     with pytest.raises(MpcInfeasible):
-        TacticalMpc(TACTICAL, VEHICLE).plan(0.0, chi0, path, 0.0, wall_ahead(1.0))
+        TacticalMpc(TACTICAL_R05, VEHICLE).plan(0.0, chi0, path, 0.0, wall_ahead(1.0))
 
 
 def test_only_the_faces_a_start_lies_outside_of_are_widened() -> None:
@@ -645,12 +649,12 @@ def test_only_the_faces_a_start_lies_outside_of_are_widened() -> None:
     # corridor (at rest, 4 cm short of the +x face) they are the same; from 6 cm past it only
     # faces of the first stride differ, each moved out to the start and no farther.
     path = WaypointPath(np.array([[0.4, 0.0, 1.2], [-3.0, 0.0, 1.2]]))
-    hard = dataclasses.replace(TACTICAL, corridor_start_tolerance_m=0.0)
-    n_t = TACTICAL.steps_per_stride
+    hard = dataclasses.replace(TACTICAL_R05, corridor_start_tolerance_m=0.0)
+    n_t = TACTICAL_R05.steps_per_stride
     for x0, widened in ((0.46, False), (0.56, True)):
         chi0 = chi_from_kinematics([x0, 0.0, 1.2], yaw_rad=math.pi)
         bounds = []
-        for params in (TACTICAL, hard):
+        for params in (TACTICAL_R05, hard):
             mpc = TacticalMpc(params, VEHICLE)
             with contextlib.suppress(MpcInfeasible):  # the QP was posed all the same
                 mpc.plan(0.0, chi0, path, 0.0, wall_ahead(1.0))
@@ -716,20 +720,20 @@ def test_a_start_nearer_a_face_than_it_can_stop_widens_that_face_to_the_stop() -
     wall = wall_ahead(1.0)
     path = WaypointPath(np.array([[0.4, 0.0, 1.2], [-3.0, 0.0, 1.2]]))
     chi0 = chi_from_kinematics([0.4, 0.0, 1.2], [0.3, 0.0, 0.0], yaw_rad=math.pi)
-    hard = TacticalMpc(dataclasses.replace(TACTICAL, corridor_start_tolerance_m=0.0), VEHICLE)
+    hard = TacticalMpc(dataclasses.replace(TACTICAL_R05, corridor_start_tolerance_m=0.0), VEHICLE)
     with contextlib.suppress(MpcInfeasible):  # posed all the same
         hard.plan(0.0, chi0, path, 0.0, wall, max_iter=1)
     assert not qp_is_feasible(hard)
     # Cold, OSQP needs more than its 2,000 iterations on this thin problem (in flight the
     # solves are warm, and the guidance's recovery solve has osqp_recovery_max_iter).
-    mpc = TacticalMpc(TACTICAL, VEHICLE)
-    sol = mpc.plan(0.0, chi0, path, 0.0, wall, max_iter=TACTICAL.osqp_recovery_max_iter)
+    mpc = TacticalMpc(TACTICAL_R05, VEHICLE)
+    sol = mpc.plan(0.0, chi0, path, 0.0, wall, max_iter=TACTICAL_R05.osqp_recovery_max_iter)
     assert qp_is_feasible(mpc)
-    n_t, tau, k = TACTICAL.steps_per_stride, TACTICAL.tracking_lag_s, mpc.lag_window_steps
+    n_t, tau, k = TACTICAL_R05.steps_per_stride, TACTICAL_R05.tracking_lag_s, mpc.lag_window_steps
     x, v = sol.states[:, 0], sol.states[:, 3]
     rows = np.array([x[j] + tau * (v[max(j - k, 0)] - v[j]) for j in range(1, n_t + 1)])
     assert rows.max() > 0.5 + 0.005  # it needed the room
-    assert rows.max() <= 0.5 + TACTICAL.corridor_start_tolerance_m + 0.01
+    assert rows.max() <= 0.5 + TACTICAL_R05.corridor_start_tolerance_m + 0.01
     assert x[n_t + 1:].max() <= 0.5 + 0.01  # from the second stride the corridor holds
     # Against the hard QP from the same start, only first-stride collision rows were widened,
     # each by at most the tolerance; from the same place at rest nothing is.
@@ -740,7 +744,7 @@ def test_a_start_nearer_a_face_than_it_can_stop_widens_that_face_to_the_stop() -
         name = mpc.describe_row(int(r))
         assert name.startswith("collision half-space (17)"), name
         assert int(name.rsplit(" ", 1)[1]) <= n_t, name
-        assert 0.0 < widened[r] - unwidened[r] <= TACTICAL.corridor_start_tolerance_m + 1e-9
+        assert 0.0 < widened[r] - unwidened[r] <= TACTICAL_R05.corridor_start_tolerance_m + 1e-9
     rest_chi = chi_from_kinematics([0.4, 0.0, 1.2], yaw_rad=math.pi)
     for m in (mpc, hard):
         m.plan(0.0, rest_chi, path, 0.0, wall)
@@ -801,34 +805,34 @@ def test_a_hover_beside_the_next_corridor_retries_with_a_slower_clock_and_keeps_
                                   [24.9, 8.0, 0.9]]))
     chi0 = chi_from_kinematics(start, yaw_rad=-math.pi / 2)
     walls = door_wall()
-    assert TACTICAL.corridor_lag == 0.0  # off by default
-    no_retry = TacticalMpc(TACTICAL, VEHICLE)
+    assert TACTICAL_R05.corridor_lag == 0.0  # off by default
+    no_retry = TacticalMpc(TACTICAL_R05, VEHICLE)
     with pytest.raises(MpcInfeasible):
         no_retry.plan(0.0, chi0, path, 0.0, walls)
     assert no_retry.n_corridor_retries == 0
-    lagged = dataclasses.replace(TACTICAL, corridor_lag=1.0)
+    lagged = dataclasses.replace(TACTICAL_R05, corridor_lag=1.0)
     mpc = TacticalMpc(lagged, VEHICLE)
     sol = mpc.plan(0.0, chi0, path, 0.0, walls)
     assert mpc.n_corridor_retries == 1
     # The retry kept the first segment's corridor longer than the clock would have...
     first_door_step = int(np.argmax(sol.step_corridor > 0))
-    assert first_door_step * TACTICAL.dt_s > 0.5 + 1e-9
+    assert first_door_step * TACTICAL_R05.dt_s > 0.5 + 1e-9
     # ...and the trajectory is clear of the wall: where the autopilot will have the vehicle
     # (tracking_lag_s) inside each step's own corridor, and the planned positions about the
     # collision radius from every obstacle point (the lag term lets r itself lie a few
     # centimetres past a face while the vehicle speeds up away from it).
     assert lag_excess(sol, lagged.tracking_lag_s, mpc.lag_window_steps) <= 0.011
     d = np.linalg.norm(sol.states[:, None, POS] - walls.points_m[None, :, :], axis=2)
-    assert d.min() >= TACTICAL.collision_radius_m - 0.05
+    assert d.min() >= TACTICAL_R05.collision_radius_m - 0.05
     # A second solve along the same path goes on from it, through the door.
     follower = PathFollower(mpc, path, 0.0)
     chi, t = chi0, 0.0
     for _ in range(40):
         sol = follower.plan(t, chi, walls)
-        t = round(t + TACTICAL.replan_period_s, 9)
+        t = round(t + TACTICAL_R05.replan_period_s, 9)
         chi = sol.state_at(t)
         d = np.linalg.norm(chi[None, POS] - walls.points_m, axis=1)
-        assert d.min() >= TACTICAL.collision_radius_m - 0.05
+        assert d.min() >= TACTICAL_R05.collision_radius_m - 0.05
     assert chi[1] < 11.0  # through the door
 
 
