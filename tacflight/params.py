@@ -654,24 +654,29 @@ class TrajectoryParams:
     braking solves under a 0.3 s tracking lag that converge at 1,600-2,000 iterations. An
     iteration count, not OSQP's time limit, so lockstep missions stay reproducible."""
     osqp_check_iter: int = 0
-    """Addition, off by default: a solve that OSQP has neither finished nor given up by this
-    many ADMM iterations is paused there, and its iterate re-simulated and checked exactly, as
-    the last iterate at ``osqp_max_iter`` is; if every constraint holds it is flown, otherwise
-    OSQP runs on from where it stopped (the same iterates as one uninterrupted solve, checked
-    again every this many iterations) up to the limit. The iterate passes the same check as
-    every solution but is not optimal: the 190 solves of the office's reckless mission that
-    took 1,000 iterations or more, replayed from their warm starts, 89 passed at 400
-    iterations, their cost a median 0.2 % below the best checked iterate's (within the check's
-    tolerance) and at most 2.9 % above it for nine in ten (8.1 % at 200 iterations); 69 had
-    not passed by 2,000. With 400, Table I's nine missions side by side spent 132 s in OSQP
-    against 170 s, the CPU time per simulated second 0.94 of before, failed solves 291 against
-    295, no collision; generated worlds 1-6, both presets, all covered and landed; but
-    generated world 7 (reckless), which the code without pauses covers (lowest clearance
-    0.279 m), collided at 67 s: three paused iterates in a row (400, 1,200, 800 iterations) on
-    a hard stretch, then seven failed solves in ten ticks (never three in a row, so no brake)
-    while the vehicle swung round at up to 1.34 m/s into an obstacle. It stays off until that
-    is understood. A multiple of OSQP's ρ adaptation interval, 50 (a pause elsewhere would
-    shift its schedule). 0: no pause, the check at the limit only. Default 0."""
+    """Addition, off by default (both bundled presets set 400): a solve that OSQP has neither
+    finished nor given up by this many ADMM iterations is paused there, and its iterate
+    re-simulated and checked exactly, as the last iterate at ``osqp_max_iter`` is; if every
+    constraint holds it is flown, otherwise OSQP runs on from where it stopped (the same
+    iterates as one uninterrupted solve, checked again every this many iterations) up to the
+    limit. The iterate passes the same check as every solution but is not optimal: the 190
+    solves of the office's reckless mission that took 1,000 iterations or more, replayed from
+    their warm starts, 89 passed at 400 iterations, their cost a median 0.2 % below the best
+    checked iterate's (within the check's tolerance) and at most 2.9 % above it for nine in ten
+    (8.1 % at 200 iterations); 69 had not passed by 2,000. With 400, Table I's nine missions
+    side by side spent 132 s in OSQP against 170 s, the CPU time per simulated second 0.94 of
+    before, failed solves 291 against 295, no collision; generated worlds 1-6, both presets,
+    all covered and landed; but generated world 7 (reckless), which the code without pauses
+    covers (lowest clearance 0.279 m), collided at 67 s: three paused iterates in a row (400,
+    1,200, 800 iterations) on a hard stretch, then seven failed solves in ten ticks (never
+    three in a row, so no brake) while the vehicle swung round at up to 1.34 m/s into an
+    obstacle. With the brake on 3 failed solves of the last 5 (``guidance.mpc_failure_window``)
+    that mission is covered, and the soak of the bundled worlds and generated worlds 1-20 (49
+    missions, with the 0.55 m collision radius), side by side with 0: 49 of 49 covered, 0
+    collisions either way, OSQP time per simulated second 0.84, CPU time 0.89, failed solves
+    3,430 against 3,090, the lowest clearance 0.310 against 0.283 m. A multiple of OSQP's ρ
+    adaptation interval, 50 (a pause elsewhere would shift its schedule). 0: no pause, the
+    check at the limit only. Default 0."""
     osqp_recovery_max_iter: int = 20000
     """OSQP's iteration limit for the guidance's recovery solve: when a failed solve would give
     the path up (``guidance.mpc_failures_to_hold``) with the vehicle at rest (it holds, so a
