@@ -21,8 +21,8 @@ cached per map version, and a live map changes at every frame).
 
 Phases (:class:`Phase`): ``TAKEOFF`` (climb to the home point, then turn on the spot by
 ``guidance.initial_scan_rad``), ``EXPLORE``, ``RETURN`` (after coverage: LPA* to the home
-point), ``LAND`` (descend until the vertical speed stays near 0), ``DONE``; ``HOLD`` while the
-MPC has no solution.
+point, the path's last waypoint the point itself; at rest there, ``LAND``), ``LAND`` (descend
+until the vertical speed stays near 0), ``DONE``; ``HOLD`` while the MPC has no solution.
 
 Typed failures and their fallbacks (DESIGN.md, principle 6): ``MpcInfeasible`` -> fly on
 along the last plan while it lasts, and once ``guidance.mpc_failures_to_hold`` of the last
@@ -82,6 +82,13 @@ iterations if the vehicle moves slower than this [m/s] (it holds: there is time)
 REENTRY_M = 0.6
 """How far [m] from the vehicle's voxel the planner's start may be taken when that voxel joins
 no traversable voxel (:meth:`Guidance._plan_start`)."""
+
+HOME_REST_SPEED_M_S = 0.1
+"""The return lands once the vehicle is within ``guidance.home_tolerance_m`` of the home point
+and slower than this [m/s] (:meth:`Guidance._replan_return`)."""
+
+HOME_SETTLE_S = 5.0
+"""... or this long [s] after the path home ended, within twice the tolerance."""
 
 LOOK_START_SPEED_M_S = 0.2
 """A turn on the spot to face a viewpoint's target starts only below this speed [m/s]: the
@@ -289,6 +296,7 @@ class Guidance:
         self._hold_yaw = 0.0
         self._takeoff: dict[str, float] = {}
         self._land: dict[str, float] = {}
+        self._settle_t0: float | None = None  # when the path home ended near home
         self._pending_phase: Phase | None = None
         self._planned_cache: tuple[Any, float, list[Setpoint]] | None = None
         self._last_step_t: float | None = None
@@ -705,11 +713,22 @@ class Guidance:
         gp = self.params
         speed = float(np.linalg.norm(state.vel_enu_m_s))
         dist = float(np.linalg.norm(pos - self.home_enu_m))
-        # Home reached: within the tolerance, or stopped near it at the end of the path home
-        # (the path ends at the home voxel's centre, which may lie half a voxel from the home
-        # point; a vehicle that settles just outside the tolerance must not circle forever).
-        if speed < 0.3 and (dist < gp.home_tolerance_m or (
-                dist < 2.0 * gp.home_tolerance_m and self._path_done(t, pos))):
+        # Home reached: at rest within the tolerance, or at the end of the path home within
+        # twice that (a vehicle that settles just outside must not circle for ever). At the
+        # path's end the MPC is still bringing the vehicle to rest on the home point (its
+        # clock runs ahead of the vehicle): landing there and then started 0.2-0.3 m short,
+        # and the FC's LAND descends where it starts. So wait for rest, or HOME_SETTLE_S.
+        done = self._path_done(t, pos)
+        if done and dist < 2.0 * gp.home_tolerance_m:
+            if self._settle_t0 is None:
+                self._settle_t0 = t
+            if (speed < HOME_REST_SPEED_M_S and dist < gp.home_tolerance_m) or \
+                    t - self._settle_t0 >= HOME_SETTLE_S:
+                self.phase = Phase.LAND
+                self._clear_path()
+            return
+        self._settle_t0 = None
+        if speed < HOME_REST_SPEED_M_S and dist < gp.home_tolerance_m:
             self.phase = Phase.LAND
             self._clear_path()
             return
@@ -744,6 +763,14 @@ class Guidance:
             return "kept"
         wps = np.asarray(plan.waypoints_enu_m, dtype=float)
         reentry = not np.array_equal(start, pos)
+        if self._resume is Phase.RETURN and len(wps) >= 2:
+            # The path home ends at the home point itself, not at its voxel's centre (up to
+            # half a voxel's diagonal away): the vehicle lands where it took off.
+            grid = self.map.grid
+            ends = grid.index_of(np.stack([wps[-1], goal]))
+            if np.array_equal(ends[0], ends[1]):
+                wps = wps.copy()
+                wps[-1] = goal
         if len(wps) < 2 and not reentry:
             return "here" if self._resume is Phase.RETURN else "unreachable"
         self._set_path(wps, plan.vertices, t, state, reentry)
@@ -808,7 +835,7 @@ class Guidance:
             if run > 0.02:
                 pts.insert(0, start - vel / speed * run)
                 progress0 = run
-        self.path = WaypointPath(np.asarray(pts))
+        self.path = WaypointPath(np.asarray(pts), rest_on_end=self._resume is Phase.RETURN)
         self._follower = PathFollower(self.mpc, self.path, self._next_mpc_time(t), progress0)
         self._vertices = np.asarray(vertices)
         self._near_path = self._neighbourhood(self._vertices)

@@ -71,7 +71,7 @@ def _see_free(g: Guidance, x_max: float) -> None:
 def _fly_to_explore(g: Guidance) -> float:
     """Step a perfectly tracking vehicle through the take-off; returns the time."""
     t = 0.0
-    pos = np.array([HOME[0], HOME[1], 0.1])
+    pos = np.array([g.home_enu_m[0], g.home_enu_m[1], 0.1])
     while g.phase is Phase.TAKEOFF and t < 60.0:
         sp = g.step(t, _state(t, pos, yaw=0.0))
         pos = np.asarray(sp.position_enu_m)
@@ -302,30 +302,73 @@ def test_goal_unreachable_selects_a_new_goal(monkeypatch: pytest.MonkeyPatch) ->
     assert g.path is not None
 
 
-def test_return_and_land_after_coverage() -> None:
-    # One goal away from home, then covered: the guidance flies there, back home and lands.
+@pytest.mark.parametrize("home", [HOME, HOME + np.array([0.09, -0.08, 0.05])],
+                         ids=["HOME", "HOME-offset"])
+def test_return_and_land_after_coverage(home: np.ndarray) -> None:
+    # One goal away from home, then covered: the guidance flies there, back home and lands on
+    # the home point (HOME lies on a voxel face, the other nowhere special: the path home ends
+    # on the point, not on its voxel's centre).
     goal = np.array([4.0, 2.6, 1.2])
-    g = _guidance(goal_source=_FixedGoals([goal]))
+    g = Guidance(load_config("tactical-greedy"), BOUNDS, home,
+                 goal_source=_FixedGoals([goal]))  # type: ignore[arg-type]
     _see_free(g, x_max=math.inf)  # a room it has seen: it flies there and back
     t = _fly_to_explore(g)
-    pos = np.array([HOME[0], HOME[1], HOME[2]])
+    pos = home.copy()
     vel = np.zeros(3)
     floor = 0.1
     far = 0.0
+    land_start = None
     while g.phase is not Phase.DONE and t < 200.0:
         sp = g.step(t, _state(t, pos, vel))
+        if land_start is None and g.phase is Phase.LAND:
+            land_start = (pos.copy(), vel.copy())
         # A perfectly tracking vehicle standing on a floor.
         pos = np.asarray(sp.position_enu_m, dtype=float).copy()
         vel = np.asarray(sp.vel_enu_m_s, dtype=float).copy()
         if pos[2] <= floor:
             pos[2], vel[2] = floor, 0.0
-        far = max(far, float(np.linalg.norm(pos - HOME)))
+        far = max(far, float(np.linalg.norm(pos - home)))
         t += 0.02
     assert g.phase is Phase.DONE
     assert far > 2.0  # it went to the goal
     assert g.events["explore"] < g.events["covered"] < g.events["home"] < g.events["done"]
-    assert np.linalg.norm(pos[:2] - HOME[:2]) < g.config.guidance.home_tolerance_m + 0.05
+    # Landing started nearly at rest (below HOME_REST_SPEED_M_S: the last few centimetres of
+    # the MPC's approach) on the home point (where an FC's LAND descends), and touched down
+    # there.
+    assert land_start is not None
+    assert np.linalg.norm(land_start[1]) < 0.1
+    assert np.linalg.norm(land_start[0] - home) < 0.06
+    assert np.linalg.norm(pos[:2] - home[:2]) < 0.06
     assert pos[2] == pytest.approx(floor)
+
+
+def test_a_vehicle_that_never_reads_at_rest_at_home_lands_after_the_settle_time() -> None:
+    # A velocity estimate biased by 0.15 m/s (above HOME_REST_SPEED_M_S) never reads at rest:
+    # once the path home has ended the vehicle lands anyway, HOME_SETTLE_S later.
+    from tacflight.guidance import HOME_REST_SPEED_M_S, HOME_SETTLE_S
+
+    goal = np.array([4.0, 2.6, 1.2])
+    g = _guidance(goal_source=_FixedGoals([goal]))
+    _see_free(g, x_max=math.inf)
+    t = _fly_to_explore(g)
+    bias = np.array([0.0, 0.15, 0.0])
+    assert np.linalg.norm(bias) > HOME_REST_SPEED_M_S
+    pos, vel = HOME.copy(), np.zeros(3)
+    land_start = None
+    while g.phase is not Phase.DONE and t < 200.0:
+        sp = g.step(t, _state(t, pos, vel + (bias if "covered" in g.events else 0.0)))
+        if land_start is None and g.phase is Phase.LAND:
+            land_start = t
+        pos = np.asarray(sp.position_enu_m, dtype=float).copy()
+        vel = np.asarray(sp.vel_enu_m_s, dtype=float).copy()
+        if pos[2] <= 0.1:
+            pos[2], vel[2] = 0.1, 0.0
+        t += 0.02
+    assert g.phase is Phase.DONE
+    assert land_start is not None
+    assert np.linalg.norm(pos[:2] - HOME[:2]) < 0.1
+    # It waited: the path home (2.9 m at about 1 m/s) ends well before this.
+    assert land_start - g.events["covered"] > HOME_SETTLE_S
 
 
 def test_map_round_trip(tmp_path) -> None:

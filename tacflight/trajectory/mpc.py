@@ -796,7 +796,13 @@ class TacticalMpc:
         r_obs = np.asarray(obstacles.nearest_obstacle_point(waypoints[:nu_s]), dtype=float)
         alpha = np.zeros(nu_s)
         for m in range(nu_s):
-            if np.all(np.isfinite(r_obs[m])):
+            # On a path to rest on (home), a stride that starts at the end is not drawn to
+            # cover (addition: with the pull the receding horizon settles between the end and
+            # the pull's target, 0.2-0.5 m from the end, and the vehicle landed that far from
+            # home; on exploration paths the pull stays: at rest there, without it, tactical's
+            # mean distance from O rose 0.02-0.10 m on 11 of 11 soak missions).
+            if np.all(np.isfinite(r_obs[m])) and not (
+                    path.rest_on_end and s_way[m + 1] >= end_m - 1e-9):
                 alpha[m] = (1.0 - p.coast_blend) * f_sat(
                     p.coast_saturation_1_m * (waypoints[m] - r_obs[m]))
         r_obs = np.where(np.isfinite(r_obs), r_obs, 0.0)

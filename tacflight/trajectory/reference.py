@@ -30,9 +30,12 @@ class WaypointPath:
     """A polyline ``points_enu_m`` (n, 3) ENU [m], n >= 1 (a planner's waypoints).
 
     Consecutive duplicate points are dropped. ``cum_m`` (n,): arc length at each vertex [m].
+    ``rest_on_end``: the vehicle is to come to rest on the last point itself (the path home,
+    where it lands): the MPC draws no stride that starts at the end toward cover (22).
     """
 
     points_enu_m: np.ndarray
+    rest_on_end: bool = False
     cum_m: np.ndarray = field(init=False, repr=False)
 
     def __post_init__(self) -> None:

@@ -19,7 +19,9 @@ def test_test_room_mission_covers_without_collision_and_lands() -> None:
     assert f["terminated"] == "covered", f
     assert f["collisions"] == 0
     assert f["landed"]
-    assert f["landing_error_m"] < 0.5
+    # On the take-off spot: the path home ends on the home point and landing waits for rest
+    # there (3 cm measured; 0.39 m when tactical's pull to cover held it off the path's end).
+    assert f["landing_error_m"] < 0.15
     assert f["coverage"] >= 0.97
     assert 0 < f["mission_time_s"] < f["total_time_s"]
     assert f["min_clearance_m"] > 0.25

@@ -234,6 +234,27 @@ def test_path_end_brings_the_vehicle_to_rest() -> None:
     np.testing.assert_allclose(sol.states[-1, ACC], 0.0, atol=0.05)
 
 
+@pytest.mark.parametrize("rest_on_end", [True, False])
+def test_tactical_comes_to_rest_on_the_end_of_a_path_home_beside_a_wall(
+        rest_on_end: bool) -> None:
+    # The corridor's waypoints, 1.4 m from the nearer wall: tactical coasts that wall on the
+    # way. On a path to rest on (home), nothing pulls the horizon to the wall once it lies
+    # past the end, and the receding horizon brings the vehicle to rest on the end itself
+    # (the return lands there); on an exploration path the pull stays, and the vehicle rests
+    # between the end and the wall.
+    vmap = corridor_map()
+    end = np.array([4.0, 1.3, 2.0])
+    path = WaypointPath(np.array([[0.0, 1.3, 2.0], end]), rest_on_end=rest_on_end)
+    _, sols = fly(TACTICAL, path, vmap, 14.0)
+    pos = executed_positions(sols, TACTICAL)
+    assert pos[:, 1].min() < 1.3 - 0.25  # it did coast the wall
+    np.testing.assert_allclose(sols[-1].states[TACTICAL.replan_steps, VEL], 0.0, atol=0.02)
+    if rest_on_end:
+        np.testing.assert_allclose(pos[-1], end, atol=0.02)
+    else:
+        assert pos[-1, 1] < end[1] - 0.1  # toward the wall at y = -0.1
+
+
 def test_a_limit_ends_the_horizon_at_rest_there_and_holds_the_clock() -> None:
     # A 10 m straight path limited at 3 m: the vehicle, flying at speed, plans to stop at the
     # limit (as at a path's end) and never beyond it; the progress clock is held there and
