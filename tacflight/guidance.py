@@ -83,9 +83,14 @@ REENTRY_M = 0.6
 """How far [m] from the vehicle's voxel the planner's start may be taken when that voxel joins
 no traversable voxel (:meth:`Guidance._plan_start`)."""
 
-HOME_REST_SPEED_M_S = 0.1
+HOME_REST_SPEED_M_S = 0.05
 """The return lands once the vehicle is within ``guidance.home_tolerance_m`` of the home point
-and slower than this [m/s] (:meth:`Guidance._replan_return`)."""
+and slower than this [m/s] (:meth:`Guidance._replan_return`). The MPC's last centimetres home
+are slow: at 0.1 m/s, generated world 5 (tactical) started landing 0.135 m short (0.025 m at
+0.05, 2 s later)."""
+
+HOME_REST_S = 0.5
+"""... for this long [s] (two replanning ticks at the default 2 Hz)."""
 
 HOME_SETTLE_S = 5.0
 """... or this long [s] after the path home ended, within twice the tolerance."""
@@ -297,6 +302,7 @@ class Guidance:
         self._takeoff: dict[str, float] = {}
         self._land: dict[str, float] = {}
         self._settle_t0: float | None = None  # when the path home ended near home
+        self._rest_t0: float | None = None  # since when the vehicle is at rest near home
         self._pending_phase: Phase | None = None
         self._planned_cache: tuple[Any, float, list[Setpoint]] | None = None
         self._last_step_t: float | None = None
@@ -509,6 +515,7 @@ class Guidance:
 
     def _start_phase(self, phase: Phase, t: float, state: VehicleState) -> None:
         self.phase = phase
+        self._settle_t0 = self._rest_t0 = None
         self._resume = phase
         self._clear_path()
         self.goal_enu_m = None
@@ -718,17 +725,23 @@ class Guidance:
         # path's end the MPC is still bringing the vehicle to rest on the home point (its
         # clock runs ahead of the vehicle): landing there and then started 0.2-0.3 m short,
         # and the FC's LAND descends where it starts. So wait for rest, or HOME_SETTLE_S.
-        done = self._path_done(t, pos)
-        if done and dist < 2.0 * gp.home_tolerance_m:
+        # At rest means slow for HOME_REST_S: the turn-around of an overshoot is slow too
+        # (generated world 7: it came in at 0.45 m/s and stood 0.1 m past the home point).
+        if speed < HOME_REST_SPEED_M_S and dist < gp.home_tolerance_m:
+            if self._rest_t0 is None:
+                self._rest_t0 = t
+        else:
+            self._rest_t0 = None
+        rested = self._rest_t0 is not None and t - self._rest_t0 >= HOME_REST_S - 1e-6
+        if self._path_done(t, pos) and dist < 2.0 * gp.home_tolerance_m:
             if self._settle_t0 is None:
                 self._settle_t0 = t
-            if (speed < HOME_REST_SPEED_M_S and dist < gp.home_tolerance_m) or \
-                    t - self._settle_t0 >= HOME_SETTLE_S:
+            if rested or t - self._settle_t0 >= HOME_SETTLE_S:
                 self.phase = Phase.LAND
                 self._clear_path()
             return
         self._settle_t0 = None
-        if speed < HOME_REST_SPEED_M_S and dist < gp.home_tolerance_m:
+        if rested:
             self.phase = Phase.LAND
             self._clear_path()
             return

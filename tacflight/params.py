@@ -944,9 +944,9 @@ class GuidanceParams:
     (PX4's land detector, simplified). > 0. Default 1."""
     home_tolerance_m: float = 0.3
     """The return ends (landing starts) within this distance [m] of the home point once the
-    vehicle is at rest there (slower than 0.1 m/s; the path home ends on the home point), or
-    within twice this distance 5 s after the path home ended (a vehicle that settles just
-    outside). > 0. Default 0.3."""
+    vehicle is at rest there (slower than 0.05 m/s for 0.5 s; the path home ends on the home
+    point), or within twice this distance 5 s after the path home ended (a vehicle that
+    settles just outside). > 0. Default 0.3."""
     goal_timeout_s: float = 60.0
     """A goal not reached (nor mapped) within this time [s] is given up (a new one is
     selected). > 0. Default 60."""

@@ -7,7 +7,17 @@ import math
 import numpy as np
 import pytest
 
-from tacflight.guidance import LOOK_START_SPEED_M_S, Braking, Guidance, Phase, load_map, save_map
+from tacflight.guidance import (
+    HOME_REST_S,
+    HOME_REST_SPEED_M_S,
+    HOME_SETTLE_S,
+    LOOK_START_SPEED_M_S,
+    Braking,
+    Guidance,
+    Phase,
+    load_map,
+    save_map,
+)
 from tacflight.mapping import OCCUPIED
 from tacflight.messages import VehicleState, quat_from_euler
 from tacflight.params import load_config
@@ -336,17 +346,50 @@ def test_return_and_land_after_coverage(home: np.ndarray) -> None:
     # the MPC's approach) on the home point (where an FC's LAND descends), and touched down
     # there.
     assert land_start is not None
-    assert np.linalg.norm(land_start[1]) < 0.1
+    assert np.linalg.norm(land_start[1]) < HOME_REST_SPEED_M_S
     assert np.linalg.norm(land_start[0] - home) < 0.06
     assert np.linalg.norm(pos[:2] - home[:2]) < 0.06
     assert pos[2] == pytest.approx(floor)
 
 
+def test_the_turn_around_of_an_overshoot_past_home_is_not_rest() -> None:
+    # Arriving, the vehicle is thrown 0.15 m past the home point and stands still there for an
+    # instant, when the guidance looks (the turn-around of an overshoot: PX4's lag at the end
+    # of a brisk approach). Landing does not start there: the vehicle is flown back and lands
+    # on the home point.
+    goal = np.array([4.0, 2.6, 1.2])
+    g = _guidance(goal_source=_FixedGoals([goal]))
+    _see_free(g, x_max=math.inf)
+    t = _fly_to_explore(g)
+    past = HOME + 0.15 * (HOME - goal) / np.linalg.norm(HOME - goal)
+    pos, vel = HOME.copy(), np.zeros(3)
+    thrown = False
+    still: int | None = None  # standing still at `past` until this many replans
+    land_start = None
+    while g.phase is not Phase.DONE and t < 200.0:
+        sp = g.step(t, _state(t, pos, vel))
+        if land_start is None and g.phase is Phase.LAND:
+            land_start = pos.copy()
+        pos = np.asarray(sp.position_enu_m, dtype=float).copy()
+        vel = np.asarray(sp.vel_enu_m_s, dtype=float).copy()
+        if not thrown and "covered" in g.events and np.linalg.norm(pos - HOME) < 0.1:
+            thrown, still = True, g.counters.replans + 1
+        if still is not None:
+            if g.counters.replans < still:
+                pos, vel = past.copy(), np.zeros(3)
+            else:
+                still = None
+        if pos[2] <= 0.1:
+            pos[2], vel[2] = 0.1, 0.0
+        t += 0.02
+    assert thrown and g.phase is Phase.DONE
+    assert land_start is not None
+    assert np.linalg.norm(land_start - HOME) < 0.06
+
+
 def test_a_vehicle_that_never_reads_at_rest_at_home_lands_after_the_settle_time() -> None:
     # A velocity estimate biased by 0.15 m/s (above HOME_REST_SPEED_M_S) never reads at rest:
     # once the path home has ended the vehicle lands anyway, HOME_SETTLE_S later.
-    from tacflight.guidance import HOME_REST_SPEED_M_S, HOME_SETTLE_S
-
     goal = np.array([4.0, 2.6, 1.2])
     g = _guidance(goal_source=_FixedGoals([goal]))
     _see_free(g, x_max=math.inf)
@@ -416,7 +459,14 @@ def test_return_home_command_returns_then_lands() -> None:
     g.return_home()
     pos = HOME.copy()
     g.step(t, _state(t, pos))
-    assert g.phase is Phase.LAND  # already home: landing starts at once
+    assert g.phase is not Phase.LAND  # already home, but at rest only from now on
+    # At rest on the home point for HOME_REST_S (the next replanning tick): landing starts.
+    t_rest = t + HOME_REST_S
+    while g.phase is not Phase.LAND and t < t_rest + 0.05:
+        t += 0.02
+        g.step(t, _state(t, pos))
+    assert g.phase is Phase.LAND
+    assert t >= t_rest
     assert "covered" not in g.events
 
 

@@ -64,7 +64,9 @@ Cost (19)-(23), with stride m weighted ν_dis^m:
   *point*, as the text around (22) says), moved ``coast_standoff_m`` toward r̂_{k+m} (addition:
   the pull is toward the place to coast the obstacle from, not into it; with the paper's r_O
   the optimum presses against a collision face with a large multiplier, which OSQP resolves
-  slowly). r̃ is affine in r, r̃ = c_m (r - r*_m) with
+  slowly). On a path to rest on (``WaypointPath.rest_on_end``: the path home) α_m = 0 for a
+  stride that starts at the path's end (addition: the vehicle comes to rest on the end, not
+  between it and cover). r̃ is affine in r, r̃ = c_m (r - r*_m) with
   c_m = α_m + μ13 and r*_m = (α_m r_O,m + μ13 r̂_{k+m+1}) / c_m, so the term is a quadratic in
   (r_j, λ_j) with weights w c², w c, w (w = ν_dis^m g_j⁻¹) and target r*_m. The paper writes
   (21)-(22) for one stride with target r̂_{k+ν_s}; as its text asks the cost to approximate the

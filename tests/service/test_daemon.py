@@ -298,7 +298,9 @@ def test_demo_flies_the_test_room_to_landing_and_the_ground_sees_it(tmp_path):
           f"mission {f['mission_time_s']:.1f} s vs {lockstep['mission_time_s']:.1f} s")
     assert f["coverage"] >= min(0.97, lockstep["coverage"]) - 0.03
     assert f["collisions"] == 0
-    assert f["landed"] and f["landing_error_m"] < 0.5
+    # Landed on the take-off spot: the return waits for rest on the home point before the
+    # FC's LAND (office demo 0.04 m; 0.13-0.55 m when it started landing on the way in).
+    assert f["landed"] and f["landing_error_m"] < 0.3
     # The ground side received every kind of telemetry while the mission flew.
     for topic in ("state", "phase", "coverage", "goal", "path", "trajectory", "map", "health"):
         assert topic in result.topics, (topic, sorted(result.topics))
