@@ -276,6 +276,14 @@ class ExplorationParams:
     partitions hold thousands, and ties the tail's leftovers of a few dozen voxels, which the
     exact rule visits across the map by a voxel's difference (the systematic preset sets 50;
     figures in config/goals/systematic.toml). Integer in [0, 2^31 - 1]. Default 0."""
+    min_unexplored_voxels: int = 0
+    """Addition: a partition is sufficiently unexplored (a goal candidate, and one that keeps
+    the mission going, Algorithm 1 line 2) only if it also holds at least this many unexplored
+    voxels (0: the ratio alone, the paper's rule). With μ1 = 0.97 a 500-voxel leaf is a goal
+    with 15 voxels left. 50 took 11 % off the mission times of large rooms (README, "No goal
+    for a few dozen voxels"), but a floor is blind to the leaf's size: in a room of 8 x 6 m the
+    deepest leaves hold 40 voxels and are never goals. The presets leave it at 0. Integer in
+    [0, 2^31 - 1]. Default 0."""
     min_half_edge_m: float = 0.4
     """μ3: a partition is split only while half its smallest edge is >= μ3 [m]. > 0.
     Default 0.4 (two voxels of 0.2 m)."""
@@ -305,6 +313,8 @@ class ExplorationParams:
         check_range("exploration.max_tie_fraction", self.max_tie_fraction, 0.0, 1.0,
                     lo_open=True)
         _check_int("exploration.max_tie_voxels", self.max_tie_voxels, 0, MAX_INT32)
+        _check_int("exploration.min_unexplored_voxels", self.min_unexplored_voxels, 0,
+                   MAX_INT32)
         check_positive("exploration.min_half_edge_m", self.min_half_edge_m)
         _check_int("exploration.split_min_explored_voxels", self.split_min_explored_voxels, 0,
                    MAX_INT32)

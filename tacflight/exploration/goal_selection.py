@@ -2,7 +2,9 @@
 
 Given the leaves {P_i} of :func:`~tacflight.exploration.octree.partition`:
 
-1. The *sufficiently unexplored* partitions P̃ are those with n_unexplored / n ≥ 1 - μ1.
+1. The *sufficiently unexplored* partitions P̃ are those with n_unexplored / n ≥ 1 - μ1 (and,
+   an addition, n_unexplored ≥ ``min_unexplored_voxels``, so that a few dozen leftover voxels
+   are not worth a flight; 0, the paper's rule, by default and in the presets).
 2. A partition is *accessible* when the planner can reach one of its unexplored voxels: some
    unexplored (and not retired, below) voxel of it lies in the connected component of the
    vehicle's voxel in the planner's graph (26-connected traversable voxels, unexplored ones
@@ -40,7 +42,7 @@ Given the leaves {P_i} of :func:`~tacflight.exploration.octree.partition`:
    (which an accessible partition has).
 
 Coverage (Algorithm 1, line 2): the map is covered when no accessible partition has an explored
-ratio below μ1.
+ratio below μ1 (among those with ``min_unexplored_voxels`` unexplored voxels or more).
 
 Viewable partitions (addition, :class:`ViewCone`): the planner keeps the vehicle to a band of
 heights, so in a hall taller than the band the partitions along the ceiling hold no reachable
@@ -200,8 +202,10 @@ class ViewCone:
 
 
 def sufficiently_unexplored(part: Partition, params: ExplorationParams) -> np.ndarray:
-    """(M,) bool: n_unexplored / n ≥ 1 - μ1."""
-    return part.unexplored >= (1.0 - params.coverage_ratio) * part.total
+    """(M,) bool: n_unexplored / n ≥ 1 - μ1, and n_unexplored ≥ ``min_unexplored_voxels``."""
+    unexplored = part.unexplored
+    return ((unexplored >= (1.0 - params.coverage_ratio) * part.total)
+            & (unexplored >= params.min_unexplored_voxels))
 
 
 def proximal_rank(barycenters_m: np.ndarray, position_m: np.ndarray, direction: np.ndarray,
@@ -337,8 +341,10 @@ def goal_in_partition(
 
 
 def is_covered(part: Partition, accessible: np.ndarray, params: ExplorationParams) -> bool:
-    """Algorithm 1, line 2 negated: no accessible partition has explored ratio < μ1."""
-    below = part.explored < params.coverage_ratio * part.total
+    """Algorithm 1, line 2 negated: no accessible partition has explored ratio < μ1 (and at
+    least ``min_unexplored_voxels`` unexplored voxels)."""
+    below = ((part.explored < params.coverage_ratio * part.total)
+             & (part.unexplored >= params.min_unexplored_voxels))
     return not bool(np.any(below & np.asarray(accessible, dtype=bool)))
 
 

@@ -165,6 +165,26 @@ def test_coverage_ignores_inaccessible_partitions() -> None:
     assert is_covered(part, np.array([True, True, False]), params)
 
 
+def test_a_partition_with_fewer_unexplored_voxels_than_the_floor_is_no_goal() -> None:
+    # Boxes of 8^3 = 512 voxels: 20, 40 and 300 unexplored; the ratio alone (0.03 of 512 =
+    # 15.4) makes all three sufficiently unexplored.
+    part = row_partition([492, 472, 212], edge=8)
+    assert sufficiently_unexplored(part, ExplorationParams()).tolist() == [True, True, True]
+    params = ExplorationParams(min_unexplored_voxels=40)
+    assert sufficiently_unexplored(part, params).tolist() == [False, True, True]
+    # The greedy choice from box 0 skips it for the nearest one at the floor or above.
+    greedy = ExplorationParams(proximity_weight=1.0, min_unexplored_voxels=40)
+    position = part.barycenters_m[0]
+    index, _, _, _, _ = choose_partition(part, np.ones(3, bool), greedy, position, np.zeros(3))
+    assert index == 1
+    # Only box 0 accessible: covered with the floor, not without it.
+    only_first = np.array([True, False, False])
+    assert is_covered(part, only_first, params)
+    assert not is_covered(part, only_first, ExplorationParams())
+    with pytest.raises(ValueError, match="exploration.min_unexplored_voxels"):
+        ExplorationParams(min_unexplored_voxels=-1)
+
+
 # --------------------------------------------------------------------------------------------
 # On a real map
 # --------------------------------------------------------------------------------------------
