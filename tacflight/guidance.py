@@ -177,6 +177,9 @@ class GuidanceCounters:
     """MPC ticks that flew on along the last solution after ``MpcInfeasible`` (until
     ``guidance.mpc_failures_to_hold`` of the last ``guidance.mpc_failure_window`` solves have
     failed: that one holds and replans)."""
+    plan_brakes: int = 0
+    """Holds of ``MpcInfeasible`` that braked along the last solution's path
+    (:class:`PlanBraking`) rather than along the velocity."""
     mpc_corridor_retries: int = 0
     """MPC solves retried with the corridors of a slower clock
     (``trajectory.corridor_lag``)."""
@@ -297,7 +300,7 @@ class Guidance:
                                                 + 0.5 * math.sqrt(3.0) * h)
         self._clear_footprint_at_next_step = False
         self._hold_pos: np.ndarray | None = None
-        self._brake: Braking | None = None
+        self._brake: Braking | PlanBraking | None = None
         self._hold_yaw = 0.0
         self._takeoff: dict[str, float] = {}
         self._land: dict[str, float] = {}
@@ -1200,7 +1203,7 @@ class Guidance:
                 self._pred_t = t + self._period
                 return
             self._pred = None
-            self._hold(t, state)
+            self._hold(t, state, prev if self._phase_flying() else None)
             if failures >= limit_failures:
                 self._mpc_failed.clear()
                 self._clear_path()
@@ -1249,15 +1252,24 @@ class Guidance:
     def _phase_flying(self) -> bool:
         return self.phase in (Phase.EXPLORE, Phase.RETURN)
 
-    def _hold(self, t: float, state: VehicleState) -> None:
+    def _hold(self, t: float, state: VehicleState, along: MpcSolution | None = None) -> None:
         """Stop and hold (the fallback of ``MpcInfeasible``): a vehicle still moving brakes at
-        ``trajectory.max_accel_m_s2`` along its velocity (:class:`Braking`) and holds where
-        that stops it."""
+        ``trajectory.max_accel_m_s2`` along the path of the last solution ``along`` while
+        that covers the stop (:class:`PlanBraking`), else along its velocity
+        (:class:`Braking`), and holds where that stops it."""
         if self._hold_pos is None:
             self._hold_yaw = state.euler_rad()[2]
-            brake = Braking(t, np.asarray(state.position_enu_m, dtype=float).copy(),
-                            np.asarray(state.vel_enu_m_s, dtype=float).copy(),
-                            self.config.trajectory.max_accel_m_s2, self._hold_yaw)
+            decel = self.config.trajectory.max_accel_m_s2
+            brake: Braking | PlanBraking | None = None
+            pos = np.asarray(state.position_enu_m, dtype=float)
+            if along is not None and t < along.end_s and float(np.linalg.norm(
+                    along.state_at(t)[0:3] - pos)) <= PLAN_BRAKE_MAX_OFFSET_M:
+                brake = PlanBraking.along(along, t, decel, self._hold_yaw, decel)
+            if brake is not None:
+                self.counters.plan_brakes += 1
+            else:
+                brake = Braking(t, pos.copy(), np.asarray(state.vel_enu_m_s, dtype=float).copy(),
+                                decel, self._hold_yaw)
             self._brake = brake if brake.stop_time_s > 0.0 else None
             self._hold_pos = brake.stop_position_enu_m
         if self.phase not in (Phase.TAKEOFF, Phase.LAND, Phase.DONE):
@@ -1292,8 +1304,34 @@ class Guidance:
 # --------------------------------------------------------------------------------------------
 
 
+class _StopProfile:
+    """What :class:`Braking` and :class:`PlanBraking` share: a stop from ``t0_s`` that takes
+    ``stop_time_s``, sampled by ``at``."""
+
+    t0_s: float
+
+    @property
+    def stop_time_s(self) -> float:
+        raise NotImplementedError
+
+    def at(self, t_s: float, config: Config) -> Setpoint:
+        raise NotImplementedError
+
+    def braking_at(self, t_s: float) -> bool:
+        """Whether it is still braking at ``t_s``."""
+        return 0.0 <= t_s - self.t0_s < self.stop_time_s
+
+    def setpoints(self, t_from_s: float, rate_hz: float, config: Config) -> list[Setpoint]:
+        """The profile sampled at ``rate_hz`` from ``t_from_s`` to the stop, then the stop."""
+        end = self.t0_s + self.stop_time_s
+        n = max(0, math.ceil((end - t_from_s) * rate_hz - 1e-9))
+        out = [self.at(t_from_s + k / rate_hz, config) for k in range(n)]
+        out.append(self.at(max(end, t_from_s), config))
+        return out
+
+
 @dataclass(frozen=True)
-class Braking:
+class Braking(_StopProfile):
     """A stop along the velocity at a constant deceleration, then a hold where it stops: the
     setpoints of every hold (the guidance's on ``MpcInfeasible``, the daemon's failsafes and
     the end of a plan that ran out). A position step at the current position instead lets a
@@ -1324,10 +1362,6 @@ class Braking:
         return (np.asarray(self.position_enu_m, dtype=float)
                 + 0.5 * np.asarray(self.vel_enu_m_s, dtype=float) * self.stop_time_s)
 
-    def braking_at(self, t_s: float) -> bool:
-        """Whether it is still braking at ``t_s``."""
-        return 0.0 <= t_s - self.t0_s < self.stop_time_s
-
     def at(self, t_s: float, config: Config) -> Setpoint:
         """The setpoint at ``t_s``: position, velocity and deceleration of the braking
         profile as feed-forward, then the stop point at rest."""
@@ -1343,14 +1377,101 @@ class Braking:
         return _kinematic_setpoint(t_s, self.stop_position_enu_m, np.zeros(3), self.yaw_rad,
                                    0.0, config)
 
-    def setpoints(self, t_from_s: float, rate_hz: float, config: Config) -> list[Setpoint]:
-        """The profile sampled at ``rate_hz`` from ``t_from_s`` to the stop, then the stop."""
-        end = self.t0_s + self.stop_time_s
-        n = max(0, math.ceil((end - t_from_s) * rate_hz - 1e-9))
-        out = [self.at(t_from_s + k / rate_hz, config) for k in range(n)]
-        out.append(self.at(max(end, t_from_s), config))
-        return out
+@dataclass(frozen=True)
+class PlanBraking(_StopProfile):
+    """A stop along the path of the last MPC solution, at a constant deceleration along it,
+    then a hold where it stops: the hold of ``MpcInfeasible`` while that solution still
+    covers the stop. The solution kept the corridors (17); a stop along it keeps them, where
+    a straight stop along the velocity (:class:`Braking`) leaves a plan that was turning
+    along a corridor face: from 0.45 m to 0.26 m of an obstacle's surface at 1.1 m/s, on a
+    generated world, 1.4 cm from contact.
 
+    Build it with :meth:`along`. ``t0_s`` [s]: when braking starts; ``arc_m`` (K,): the arc
+    length of the samples (strictly increasing, from 0); ``points_m``, ``tangents``,
+    ``bends_1_m`` (K, 3): the plan's positions, unit tangents and dT/ds [1/m] there;
+    ``speed_m_s``: the plan's speed at ``t0_s``; ``decel_m_s2`` > 0; ``yaw_rad``: held.
+    """
+
+    t0_s: float
+    arc_m: np.ndarray
+    points_m: np.ndarray
+    tangents: np.ndarray
+    bends_1_m: np.ndarray
+    speed_m_s: float
+    decel_m_s2: float
+    yaw_rad: float
+
+    SAMPLE_S = 0.01
+    """Time step [s] of the plan's samples."""
+
+    @classmethod
+    def along(cls, solution: MpcSolution, t0_s: float, decel_m_s2: float, yaw_rad: float,
+              max_lateral_m_s2: float) -> PlanBraking | None:
+        """The stop along ``solution`` from ``t0_s``, or None where it cannot be one: the
+        plan is slower than ``Braking.MIN_SPEED_M_S`` there, its path from there is shorter
+        than the stop (v² / 2a), or it bends so sharply that the stop's centripetal
+        acceleration v² |dT/ds| would exceed ``max_lateral_m_s2`` somewhere."""
+        if not solution.t0_s - 1e-9 <= t0_s < solution.end_s:
+            return None
+        times = np.arange(t0_s, solution.end_s + 0.5 * cls.SAMPLE_S, cls.SAMPLE_S)
+        chi = solution.states_at(times)[0]
+        speed = float(np.linalg.norm(chi[0, 3:6]))
+        if speed <= Braking.MIN_SPEED_M_S or len(times) < 3:
+            return None
+        points = chi[:, 0:3]
+        step = np.linalg.norm(np.diff(points, axis=0), axis=1)
+        keep = np.concatenate([[True], step > 1e-6])
+        points = points[keep]
+        arc = np.concatenate([[0.0], np.cumsum(step[keep[1:]])])
+        need = speed * speed / (2.0 * decel_m_s2)
+        if len(arc) < 3 or arc[-1] < need:
+            return None
+        tangents = np.gradient(points, arc, axis=0, edge_order=2)
+        tangents /= np.linalg.norm(tangents, axis=1, keepdims=True)
+        bends = np.gradient(tangents, arc, axis=0, edge_order=2)
+        within = arc <= need + 1e-9
+        # At arc s the stop's speed squared is v0² - 2 a s.
+        lateral = (speed * speed - 2.0 * decel_m_s2 * arc[within]) * \
+            np.linalg.norm(bends[within], axis=1)
+        if float(np.max(lateral)) > max_lateral_m_s2:
+            return None
+        return cls(t0_s, arc, points, tangents, bends, speed, decel_m_s2, yaw_rad)
+
+    @property
+    def stop_time_s(self) -> float:
+        """How long braking takes [s]."""
+        return self.speed_m_s / self.decel_m_s2
+
+    def _at_arc(self, s: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        def interp(values: np.ndarray) -> np.ndarray:
+            return np.array([np.interp(s, self.arc_m, values[:, i]) for i in range(3)])
+
+        tangent = interp(self.tangents)
+        return interp(self.points_m), tangent / float(np.linalg.norm(tangent)), \
+            interp(self.bends_1_m)
+
+    @property
+    def stop_position_enu_m(self) -> np.ndarray:
+        """Where it stops and holds (3,) [m]: v² / 2a along the plan's path."""
+        return self._at_arc(self.speed_m_s * self.stop_time_s / 2.0)[0]
+
+    def at(self, t_s: float, config: Config) -> Setpoint:
+        """The setpoint at ``t_s``: the plan's point at the stop's arc length, the speed
+        along its tangent and the deceleration plus the centripetal v² dT/ds as
+        feed-forward, then the stop point at rest."""
+        if not self.braking_at(t_s):
+            return _kinematic_setpoint(t_s, self.stop_position_enu_m, np.zeros(3),
+                                       self.yaw_rad, 0.0, config)
+        tau = max(t_s - self.t0_s, 0.0)
+        v = self.speed_m_s - self.decel_m_s2 * tau
+        point, tangent, bend = self._at_arc(self.speed_m_s * tau
+                                            - 0.5 * self.decel_m_s2 * tau * tau)
+        return _kinematic_setpoint(t_s, point, v * tangent, self.yaw_rad, 0.0, config,
+                                   acceleration=-self.decel_m_s2 * tangent + v * v * bend)
+
+PLAN_BRAKE_MAX_OFFSET_M = 0.3
+"""A hold brakes along the last solution's path (:class:`PlanBraking`) only while the vehicle is
+within this much [m] of it (the tracking error in hard turns is 0.1-0.2 m)."""
 
 BLIND_STEP_M = 0.25
 """How far [m] the MPC may plan along a path whose direction lies outside the camera's view."""

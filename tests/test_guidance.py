@@ -15,6 +15,7 @@ from tacflight.guidance import (
     Braking,
     Guidance,
     Phase,
+    PlanBraking,
     load_map,
     save_map,
 )
@@ -163,7 +164,7 @@ def test_mpc_infeasible_brakes_to_a_stop_and_holds(monkeypatch: pytest.MonkeyPat
     t += 2 * period + 0.01
     sp = g.step(t + 0.2, _state(t + 0.2, here, vel=[v, 0.0, 0.0]))
     assert g.counters.mpc_infeasible >= 3
-    assert g.phase is Phase.HOLD
+    assert g.phase is Phase.HOLD and g.counters.plan_brakes == 0  # off the plan: straight
     assert here[0] <= sp.position_enu_m[0] <= here[0] + v * v / (2 * a) + 1e-9
     assert 0.0 <= sp.vel_enu_m_s[0] < v
     np.testing.assert_allclose(sp.acc_enu_m_s2, [-a, 0.0, 0.0])
@@ -243,6 +244,123 @@ def test_braking_profile_stops_where_v2_over_2a_puts_it() -> None:
     slow = Braking(0.0, p0, np.array([0.01, 0.0, 0.0]), a, 0.0)
     assert slow.stop_time_s == 0.0 and not slow.braking_at(0.0)
     np.testing.assert_allclose(slow.at(0.0, cfg).position_enu_m, p0)
+
+
+class _ArcPlan:
+    """An MpcSolution stand-in for :meth:`PlanBraking.along`: a circle of radius R about
+    ``centre`` in the horizontal plane at z = 1, flown at ``speed`` from t0 for ``span_s``."""
+
+    def __init__(self, t0: float, speed: float, radius: float, span_s: float) -> None:
+        self.t0_s, self.speed, self.radius = t0, speed, radius
+        self.end_s = t0 + span_s
+        self.centre = np.array([1.0, 1.0, 1.0])
+
+    def angle(self, t: np.ndarray) -> np.ndarray:
+        return self.speed * (np.asarray(t, dtype=float) - self.t0_s) / self.radius
+
+    def states_at(self, t_s: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        th = self.angle(np.clip(t_s, self.t0_s, self.end_s))
+        chi = np.zeros((len(th), 14))
+        chi[:, 0] = self.centre[0] + self.radius * np.cos(th)
+        chi[:, 1] = self.centre[1] + self.radius * np.sin(th)
+        chi[:, 2] = self.centre[2]
+        chi[:, 3] = -self.speed * np.sin(th)
+        chi[:, 4] = self.speed * np.cos(th)
+        return chi, np.zeros((len(th), 3)), np.zeros(len(th))
+
+
+def test_plan_braking_stops_on_the_plans_curve_where_v2_over_2a_puts_it() -> None:
+    # A plan turning on a 1 m circle at 1 m/s: braking along it at 2 m/s^2 stays on the circle
+    # (a straight stop along the velocity leaves it by 2.5 cm at the stop's 0.25 m), slows at
+    # 2 m/s^2 along the tangent plus the centripetal v^2 / R, and stops 0.25 m of arc on.
+    cfg = load_config("tactical-greedy")
+    plan, a = _ArcPlan(5.0, 1.0, 1.0, 2.0), 2.0
+    b = PlanBraking.along(plan, 5.2, a, 0.4, max_lateral_m_s2=3.0)  # type: ignore[arg-type]
+    assert b is not None
+    assert b.stop_time_s == pytest.approx(0.5)
+    th_stop = plan.angle(np.array(5.2)) + 0.25 / plan.radius
+    np.testing.assert_allclose(
+        b.stop_position_enu_m, plan.centre + np.array([math.cos(th_stop), math.sin(th_stop), 0.0]),
+        atol=1e-4)
+    sps = b.setpoints(5.2, 50.0, cfg)
+    assert len(sps) == 26 and all(s.yaw_rad == 0.4 for s in sps)
+    for sp in sps[:-1]:
+        tau = sp.time_s - 5.2
+        v = 1.0 - a * tau
+        rel = sp.position_enu_m - plan.centre
+        assert float(np.linalg.norm(rel)) == pytest.approx(plan.radius, abs=2e-4)
+        assert float(np.linalg.norm(sp.vel_enu_m_s)) == pytest.approx(v, abs=1e-9)
+        assert float(rel @ sp.vel_enu_m_s) == pytest.approx(0.0, abs=1e-3)  # tangent
+        inward = -rel / float(np.linalg.norm(rel))
+        assert float(sp.acc_enu_m_s2 @ inward) == pytest.approx(v * v / plan.radius, abs=0.02)
+        tangent = sp.vel_enu_m_s / max(v, 1e-9)
+        if v > 0.05:
+            assert float(sp.acc_enu_m_s2 @ tangent) == pytest.approx(-a, abs=0.02)
+    np.testing.assert_allclose(sps[-1].position_enu_m, b.stop_position_enu_m)
+    np.testing.assert_allclose(sps[-1].vel_enu_m_s, 0.0)
+    np.testing.assert_allclose(sps[-1].acc_enu_m_s2, 0.0)
+    straight = Braking(5.2, sps[0].position_enu_m, sps[0].vel_enu_m_s, a, 0.4)
+    off = float(np.linalg.norm(straight.stop_position_enu_m - plan.centre)) - plan.radius
+    assert off > 0.025  # what the plan's curve saves
+
+
+def test_plan_braking_is_none_where_the_plan_cannot_carry_the_stop() -> None:
+    # Too slow to brake, a plan shorter than the stop, a bend too sharp for the lateral
+    # limit, or a start outside the plan's horizon: the hold brakes straight instead.
+    a = 2.0
+    assert PlanBraking.along(_ArcPlan(0.0, 0.04, 1.0, 2.0), 0.0, a, 0.0,  # type: ignore
+                             3.0) is None
+    assert PlanBraking.along(_ArcPlan(0.0, 1.0, 1.0, 0.2), 0.0, a, 0.0,  # type: ignore
+                             3.0) is None  # 0.2 m of plan, 0.25 m of stop
+    assert PlanBraking.along(_ArcPlan(0.0, 1.0, 0.3, 2.0), 0.0, a, 0.0,  # type: ignore
+                             3.0) is None  # 1 / 0.3 = 3.3 m/s^2 at the start
+    assert PlanBraking.along(_ArcPlan(0.0, 1.0, 0.3, 2.0), 0.0, a, 0.0,  # type: ignore
+                             3.5) is not None
+    assert PlanBraking.along(_ArcPlan(0.0, 1.0, 1.0, 2.0), 2.5, a, 0.0,  # type: ignore
+                             3.0) is None
+
+
+def test_the_hold_of_failed_solves_brakes_along_the_last_plan_while_on_it(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    # Three failed solves with the vehicle on the last solution at speed: the hold brakes
+    # along that solution's path (PlanBraking), every braking setpoint on it, and holds at
+    # rest where the stop ends.
+    g = _guidance(goal_source=_FixedGoals([np.array([4.0, 2.0, 1.2])]))
+    _see_free(g, x_max=6.2)
+    t = _fly_to_explore(g)
+    g.step(t, _state(t, HOME))
+    period = g.config.trajectory.replan_period_s
+    for k in range(1, 11):  # speed up along the plan
+        tk = t + k * period
+        assert g.solution is not None
+        chi = g.solution.state_at(tk)
+        g.step(tk, _state(tk, chi[0:3], chi[3:6]))
+    t += 10 * period
+    last = g.solution
+    assert last is not None
+
+    def fail(*args: object, **kwargs: object) -> None:
+        raise MpcInfeasible("test")
+
+    monkeypatch.setattr(g.mpc, "plan", fail)
+    for k in (1, 2, 3):
+        tk = t + k * period
+        chi = last.state_at(tk)
+        g.step(tk, _state(tk, chi[0:3], chi[3:6]))
+    t3 = t + 3 * period
+    assert g.phase is Phase.HOLD and g.counters.plan_brakes == 1
+    speed = float(np.linalg.norm(last.state_at(t3)[3:6]))
+    assert speed > 0.3
+    planned = g.planned_setpoints()
+    a = g.config.trajectory.max_accel_m_s2
+    assert abs(planned[-1].time_s - (t3 + speed / a)) < period  # from the MPC tick
+    np.testing.assert_allclose(planned[-1].vel_enu_m_s, 0.0)
+    dense = last.states_at(np.linspace(t3, last.end_s, 2000))[0][:, 0:3]
+    for sp in planned:
+        assert float(np.min(np.linalg.norm(dense - sp.position_enu_m, axis=1))) < 2e-3
+    arc = float(np.sum(np.linalg.norm(np.diff(dense[np.linalg.norm(
+        dense - dense[0], axis=1) <= 1.0], axis=0), axis=1)))
+    assert arc > speed * speed / (2 * a)
 
 
 def test_planned_setpoints_span_the_whole_horizon_or_the_braking() -> None:
