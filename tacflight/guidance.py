@@ -1176,7 +1176,8 @@ class Guidance:
             # patient try, so the same path, replanned, does not fail for ever.
             self.counters.mpc_recovery_solves += 1
             tp = self.config.trajectory
-            sol = self._solve(t, chi0, limit, max(tp.osqp_recovery_max_iter, tp.osqp_max_iter))
+            sol = self._solve(t, chi0, limit, max(tp.osqp_recovery_max_iter, tp.osqp_max_iter),
+                              tp.recovery_corridor_lag or None)
         spent = time.perf_counter() - t0
         self.times.add("mpc", spent)
         if sol is None:
@@ -1234,14 +1235,17 @@ class Guidance:
         return 1 + (sum(list(self._mpc_failed)[-kept:]) if kept else 0)
 
     def _solve(self, t: float, chi0: np.ndarray, limit: float | None,
-               max_iter: int | None = None) -> MpcSolution | None:
-        """One MPC plan along the follower's path (None: infeasible); OSQP's own run time of
-        its solves goes to :attr:`times` as stage ``osqp``."""
+               max_iter: int | None = None,
+               corridor_lag: float | None = None) -> MpcSolution | None:
+        """One MPC plan along the follower's path (None: infeasible), with ``max_iter`` and
+        ``corridor_lag`` as :meth:`PathFollower.plan`; OSQP's own run time of its solves goes
+        to :attr:`times` as stage ``osqp``."""
         follower = self._follower
         assert follower is not None
         rescued = follower.n_reanchored
         try:
-            return follower.plan(t, chi0, self._obstacles, limit, max_iter=max_iter)
+            return follower.plan(t, chi0, self._obstacles, limit, max_iter=max_iter,
+                                 corridor_lag=corridor_lag)
         except MpcInfeasible:
             return None
         finally:

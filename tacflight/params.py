@@ -695,6 +695,13 @@ class TrajectoryParams:
     above the floor: every solve ended at 2,000 iterations with a first-stride corridor face
     broken by 3 cm, and every replan gave the same path; the QP was feasible and OSQP solved it
     in 13,715. Integer in [1, 10^6] (below ``osqp_max_iter``, that is used). Default 20000."""
+    recovery_corridor_lag: float = 1.0
+    """Addition: the ``corridor_lag`` of the guidance's recovery solve (above) alone, whatever
+    ``corridor_lag`` is. Generated world 2 (tactical) hovered 7 cm below its flight ceiling,
+    0.14 m beside the corridor of a path's second segment due 0.5 s ahead: every solve from
+    the hover was infeasible (not slow), and every replan gave the same path. Taken only where
+    the path would be given up otherwise, with the vehicle at rest, it costs no flight time
+    elsewhere. >= 0; 0: the recovery solve keeps ``corridor_lag``. Default 1 (half as fast)."""
     weight_update_tolerance: float = 0.1
     """The time-varying weights of (20)-(23) (g_barrier⁻¹ and the blend of (22)) are evaluated
     every solve, but handed to OSQP (which then refactors its KKT matrix) only when one of them
@@ -770,6 +777,7 @@ class TrajectoryParams:
         check_range(f"{p}.corridor_start_tolerance_m", self.corridor_start_tolerance_m, 0.0,
                     0.25)
         check_nonnegative(f"{p}.corridor_lag", self.corridor_lag)
+        check_nonnegative(f"{p}.recovery_corridor_lag", self.recovery_corridor_lag)
         check_nonnegative(f"{p}.clock_reanchor_lead_m", self.clock_reanchor_lead_m)
         check_range(f"{p}.tracking_lag_s", self.tracking_lag_s, 0.0, 1.0)
         check_range(f"{p}.tracking_lag_window_s", self.tracking_lag_window_s, self.dt_s,

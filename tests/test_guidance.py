@@ -106,8 +106,9 @@ def test_at_rest_the_last_try_before_giving_up_a_path_gets_more_iterations(
         monkeypatch: pytest.MonkeyPatch) -> None:
     # Solves that fail at the usual iteration limit but not with the recovery's: the first
     # two failures fly on along the last solution; the third, with the vehicle at rest, is
-    # retried once with trajectory.osqp_recovery_max_iter, and its plan is flown instead of a
-    # hold and a replan (generated world 5 hovered for ever without it).
+    # retried once with trajectory.osqp_recovery_max_iter and the corridors of the slower
+    # clock of trajectory.recovery_corridor_lag, and its plan is flown instead of a hold and a
+    # replan (generated worlds 5 and 2 hovered for ever without them).
     g = _guidance(goal_source=_FixedGoals([np.array([4.0, 2.0, 1.2])]))
     t = _fly_to_explore(g)
     g.step(t, _state(t, HOME))
@@ -116,11 +117,16 @@ def test_at_rest_the_last_try_before_giving_up_a_path_gets_more_iterations(
     real_plan = g.mpc.plan
     limits: list[object] = []
 
-    def slow_to_converge(*args: object, max_iter: object = None, **kwargs: object) -> object:
+    lags: list[object] = []
+
+    def slow_to_converge(*args: object, max_iter: object = None, corridor_lag: object = None,
+                         **kwargs: object) -> object:
         limits.append(max_iter)
+        lags.append(corridor_lag)
         if max_iter is None:
             raise MpcInfeasible("iteration limit")
-        return real_plan(*args, max_iter=max_iter, **kwargs)  # type: ignore[arg-type]
+        return real_plan(*args, max_iter=max_iter, corridor_lag=corridor_lag,  # type: ignore
+                         **kwargs)
 
     monkeypatch.setattr(g.mpc, "plan", slow_to_converge)
     period = g.config.trajectory.replan_period_s
@@ -132,6 +138,8 @@ def test_at_rest_the_last_try_before_giving_up_a_path_gets_more_iterations(
     g.step(t3, _state(t3, last.state_at(t3)[0:3]))
     assert g.counters.mpc_recovery_solves == 1
     assert limits[-2:] == [None, g.config.trajectory.osqp_recovery_max_iter]
+    assert g.config.trajectory.recovery_corridor_lag > 0.0
+    assert lags[-2:] == [None, g.config.trajectory.recovery_corridor_lag]
     assert g.phase is not Phase.HOLD and g.solution is not last
     assert g.counters.mpc_infeasible == 2  # the retried one found a trajectory
 

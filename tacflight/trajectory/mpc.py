@@ -741,7 +741,7 @@ class TacticalMpc:
 
     def plan(self, t_s: float, chi0: np.ndarray, path: WaypointPath, progress_m: float,
              obstacles: ObstacleQuery, limit_m: float | None = None,
-             max_iter: int | None = None) -> MpcSolution:
+             max_iter: int | None = None, corridor_lag: float | None = None) -> MpcSolution:
         """Solve the MPC from state ``chi0`` at time ``t_s`` [s] along ``path``.
 
         ``chi0``: (14,) χ world ENU (r, ṙ, r̈, r⁽³⁾, ψ, ψ̇). ``progress_m``: s >= 0, the arc
@@ -751,10 +751,15 @@ class TacticalMpc:
         :class:`ObstacleQuery`). ``limit_m``: the path counts as ending at this arc length
         (addition: the guidance stops short of unseen space), so a horizon that reaches it
         ends there at rest, as at the path's end. ``max_iter``: OSQP's iteration limit for
-        this solve only (default ``osqp_max_iter``). Raises :class:`MpcInfeasible` when no
-        trajectory is found, ``ValueError`` for malformed input.
+        this solve only (default ``osqp_max_iter``). ``corridor_lag``: that of the retry with
+        the corridors of a slower clock, for this solve only (default ``corridor_lag``; 0: no
+        retry). Raises :class:`MpcInfeasible` when no trajectory is found, ``ValueError`` for
+        malformed input.
         """
         self.last_osqp_s = None
+        lag = self.params.corridor_lag if corridor_lag is None else float(corridor_lag)
+        if not (math.isfinite(lag) and lag >= 0.0):
+            raise ValueError(f"corridor_lag must be a finite number >= 0, got {corridor_lag!r}")
         p = self.params
         n_steps, nu_s = self.n_steps, p.path_stride
         chi0 = np.asarray(chi0, dtype=float)
@@ -861,12 +866,12 @@ class TacticalMpc:
         res, rho_used, checked, n_iter = self._solve_qp(q, lo_b, hi_b, push, x_ws, y_ws, x0,
                                                         max_iter)
         corridors_lagged = False
-        if isinstance(checked, MpcInfeasible) and p.corridor_lag > 0.0:
+        if isinstance(checked, MpcInfeasible) and lag > 0.0:
             # The steps' corridors follow the path's clock; a vehicle that cannot keep up
             # with it (from a hover, 0.14 m beside a door's corridor due 0.5 s ahead) finds
             # the next corridor out of its reach. Retry with the corridors of a slower clock:
             # every one of them is clear of obstacles, so any assignment is as safe.
-            s_lag = np.minimum(clock.s_at(tau0 + step_times / (1.0 + p.corridor_lag)), end_m)
+            s_lag = np.minimum(clock.s_at(tau0 + step_times / (1.0 + lag)), end_m)
             lagged, lag_step = self._step_corridors(path, s_lag, obstacles)
             lo_l, hi_l = self._bounds(x0, lagged, lag_step, terminal, acc_end, at_end)
             if not (np.array_equal(lo_l, lo_b) and np.array_equal(hi_l, hi_b)):
@@ -1374,11 +1379,13 @@ class PathFollower:
         return float(clock.s_at(tau))
 
     def plan(self, t_s: float, chi0: np.ndarray, obstacles: ObstacleQuery,
-             limit_m: float | None = None, max_iter: int | None = None) -> MpcSolution:
+             limit_m: float | None = None, max_iter: int | None = None,
+             corridor_lag: float | None = None) -> MpcSolution:
         """:meth:`TacticalMpc.plan` at the progress due at ``t_s``. With ``limit_m`` [m] the
         path counts as ending there; progress due beyond it is held at it, or at the progress
         of the previous plan if the limit lies behind that (the clock stops, never runs back,
-        and runs on once the limit moves on). ``max_iter``: as for :meth:`TacticalMpc.plan`.
+        and runs on once the limit moves on). ``max_iter``, ``corridor_lag``: as for
+        :meth:`TacticalMpc.plan`.
 
         A solve with no usable solution, its clock more than ``clock_reanchor_lead_m`` ahead
         of the path point nearest the initial position, is retried once from there; the clock
@@ -1396,9 +1403,10 @@ class PathFollower:
         warm = self.mpc.warm_state()
         try:
             sol = self.mpc.plan(t_s, chi0, self.path, s, obstacles, limit_m=limit_m,
-                                max_iter=max_iter)
+                                max_iter=max_iter, corridor_lag=corridor_lag)
         except MpcInfeasible:
-            retried = self._reanchored(t_s, chi0, obstacles, limit_m, max_iter, s, warm)
+            retried = self._reanchored(t_s, chi0, obstacles, limit_m, max_iter, s, warm,
+                                       corridor_lag)
             if retried is None:
                 raise
             sol = retried
@@ -1406,13 +1414,14 @@ class PathFollower:
             # The plan keeps to the corridors of a clock slower by 1 + corridor_lag: until
             # the next plan, the clock runs that much slower too, so the next one starts
             # where this one is due, not where the vehicle cannot yet be.
-            lag = self.mpc.params.corridor_lag
+            lag = self.mpc.params.corridor_lag if corridor_lag is None else corridor_lag
             self.held_s += self.mpc.params.replan_period_s * lag / (1.0 + lag)
         return sol
 
     def _reanchored(self, t_s: float, chi0: np.ndarray, obstacles: ObstacleQuery,
                     limit_m: float | None, max_iter: int | None, s_m: float,
-                    warm: tuple[Any, ...]) -> MpcSolution | None:
+                    warm: tuple[Any, ...], corridor_lag: float | None = None
+                    ) -> MpcSolution | None:
         """After a failed solve at progress ``s_m``: if the clock is more than
         ``clock_reanchor_lead_m`` ahead of the path point nearest the initial position, the
         solve once more from there (warm from ``warm``), the clock set back to it if that
@@ -1428,7 +1437,7 @@ class PathFollower:
         self.mpc.restore_warm(warm)
         try:
             sol = self.mpc.plan(t_s, chi0, self.path, here, obstacles, limit_m=limit_m,
-                                max_iter=max_iter)
+                                max_iter=max_iter, corridor_lag=corridor_lag)
         except MpcInfeasible:
             return None
         self.hold_at(t_s, here)

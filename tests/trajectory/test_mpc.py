@@ -910,3 +910,35 @@ def test_the_corridor_lag_is_a_nonnegative_number() -> None:
     for bad in (-0.5, float("nan")):
         with pytest.raises(ValueError, match="trajectory.corridor_lag"):
             dataclasses.replace(TACTICAL, corridor_lag=bad)
+    for bad in (-0.5, float("nan"), float("inf")):
+        with pytest.raises(ValueError, match="trajectory.recovery_corridor_lag"):
+            dataclasses.replace(TACTICAL, recovery_corridor_lag=bad)
+
+
+def test_one_solve_can_take_its_own_corridor_lag() -> None:
+    # The hover beside the door's corridor (above) with the lag off in the parameters: a
+    # solve given corridor_lag=1 retries with the slower clock (the guidance's recovery solve
+    # does), and one given 0 on parameters with the lag on does not.
+    start = [24.66, 12.04, 0.9]
+    path = WaypointPath(np.array([start, [24.9, 11.9, 0.9], [24.9, 10.3, 0.9],
+                                  [24.9, 8.0, 0.9]]))
+    chi0 = chi_from_kinematics(start, yaw_rad=-math.pi / 2)
+    walls = door_wall()
+    mpc = TacticalMpc(TACTICAL_R05, VEHICLE)
+    with pytest.raises(MpcInfeasible):
+        mpc.plan(0.0, chi0, path, 0.0, walls)
+    sol = mpc.plan(0.0, chi0, path, 0.0, walls, corridor_lag=1.0)
+    assert mpc.n_corridor_retries == 1 and sol.corridors_lagged
+    lagged = TacticalMpc(dataclasses.replace(TACTICAL_R05, corridor_lag=1.0), VEHICLE)
+    with pytest.raises(MpcInfeasible):
+        lagged.plan(0.0, chi0, path, 0.0, walls, corridor_lag=0.0)
+    assert lagged.n_corridor_retries == 0
+    follower = PathFollower(TacticalMpc(TACTICAL_R05, VEHICLE), path, 0.0)
+    sol = follower.plan(0.0, chi0, walls, corridor_lag=1.0)
+    assert sol.corridors_lagged
+    # The clock runs slower until the next plan, by the lag of this solve.
+    period = TACTICAL_R05.replan_period_s
+    assert follower.held_s == pytest.approx(period / 2.0)
+    for bad in (-1.0, float("nan")):
+        with pytest.raises(ValueError, match="corridor_lag"):
+            mpc.plan(0.0, chi0, path, 0.0, walls, corridor_lag=bad)
