@@ -282,8 +282,13 @@ class ExplorationParams:
     voxels (0: the ratio alone, the paper's rule). With μ1 = 0.97 a 500-voxel leaf is a goal
     with 15 voxels left. 50 took 11 % off the mission times of large rooms (README, "A floor
     on a goal's unexplored voxels"), but a floor is blind to the leaf's size: in a room of
-    8 x 6 m most leaves hold 40-48 voxels and are never goals. The presets leave it at 0. Integer in
-    [0, 2^31 - 1]. Default 0."""
+    8 x 6 m most leaves hold 40-48 voxels and are never goals (see ``min_unexplored_fraction``).
+    Integer in [0, 2^31 - 1]. Default 0."""
+    min_unexplored_fraction: float = 1.0
+    """Addition: the floor ``min_unexplored_voxels`` is at most this fraction of the
+    partition's voxels, so that it scales down where the leaves are small (a room of 8 x 6 m
+    has leaves of 40-48 voxels, the office 456-494). 1: the count alone (a partition smaller
+    than the count can meet it only while wholly unexplored). In (0, 1]. Default 1."""
     min_half_edge_m: float = 0.4
     """μ3: a partition is split only while half its smallest edge is >= μ3 [m]. > 0.
     Default 0.4 (two voxels of 0.2 m)."""
@@ -315,6 +320,8 @@ class ExplorationParams:
         _check_int("exploration.max_tie_voxels", self.max_tie_voxels, 0, MAX_INT32)
         _check_int("exploration.min_unexplored_voxels", self.min_unexplored_voxels, 0,
                    MAX_INT32)
+        check_range("exploration.min_unexplored_fraction", self.min_unexplored_fraction, 0.0,
+                    1.0, lo_open=True)
         check_positive("exploration.min_half_edge_m", self.min_half_edge_m)
         _check_int("exploration.split_min_explored_voxels", self.split_min_explored_voxels, 0,
                    MAX_INT32)

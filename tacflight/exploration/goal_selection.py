@@ -3,8 +3,9 @@
 Given the leaves {P_i} of :func:`~tacflight.exploration.octree.partition`:
 
 1. The *sufficiently unexplored* partitions P̃ are those with n_unexplored / n ≥ 1 - μ1 (and,
-   an addition, n_unexplored ≥ ``min_unexplored_voxels``, so that a few dozen leftover voxels
-   are not worth a flight; 0, the paper's rule, by default and in the presets).
+   an addition, n_unexplored ≥ ``min_unexplored_voxels``, at most ``min_unexplored_fraction``
+   of the partition's voxels, so that a few dozen leftover voxels are not worth a flight; 0,
+   the paper's rule, by default).
 2. A partition is *accessible* when the planner can reach one of its unexplored voxels: some
    unexplored (and not retired, below) voxel of it lies in the connected component of the
    vehicle's voxel in the planner's graph (26-connected traversable voxels, unexplored ones
@@ -42,7 +43,7 @@ Given the leaves {P_i} of :func:`~tacflight.exploration.octree.partition`:
    (which an accessible partition has).
 
 Coverage (Algorithm 1, line 2): the map is covered when no accessible partition has an explored
-ratio below μ1 (among those with ``min_unexplored_voxels`` unexplored voxels or more).
+ratio below μ1 (among those that hold the floor of unexplored voxels of 1. or more).
 
 Viewable partitions (addition, :class:`ViewCone`): the planner keeps the vehicle to a band of
 heights, so in a hall taller than the band the partitions along the ceiling hold no reachable
@@ -201,11 +202,18 @@ class ViewCone:
 # --------------------------------------------------------------------------------------------
 
 
+def unexplored_floor(part: Partition, params: ExplorationParams) -> np.ndarray:
+    """(M,) the unexplored voxels a partition must hold to count (besides the ratio):
+    ``min_unexplored_voxels``, at most ``min_unexplored_fraction`` of its voxels."""
+    return np.minimum(float(params.min_unexplored_voxels),
+                      params.min_unexplored_fraction * np.asarray(part.total, dtype=float))
+
+
 def sufficiently_unexplored(part: Partition, params: ExplorationParams) -> np.ndarray:
-    """(M,) bool: n_unexplored / n ≥ 1 - μ1, and n_unexplored ≥ ``min_unexplored_voxels``."""
+    """(M,) bool: n_unexplored / n ≥ 1 - μ1, and n_unexplored ≥ :func:`unexplored_floor`."""
     unexplored = part.unexplored
     return ((unexplored >= (1.0 - params.coverage_ratio) * part.total)
-            & (unexplored >= params.min_unexplored_voxels))
+            & (unexplored >= unexplored_floor(part, params)))
 
 
 def proximal_rank(barycenters_m: np.ndarray, position_m: np.ndarray, direction: np.ndarray,
@@ -342,9 +350,9 @@ def goal_in_partition(
 
 def is_covered(part: Partition, accessible: np.ndarray, params: ExplorationParams) -> bool:
     """Algorithm 1, line 2 negated: no accessible partition has explored ratio < μ1 (and at
-    least ``min_unexplored_voxels`` unexplored voxels)."""
+    least :func:`unexplored_floor` unexplored voxels)."""
     below = ((part.explored < params.coverage_ratio * part.total)
-             & (part.unexplored >= params.min_unexplored_voxels))
+             & (part.unexplored >= unexplored_floor(part, params)))
     return not bool(np.any(below & np.asarray(accessible, dtype=bool)))
 
 

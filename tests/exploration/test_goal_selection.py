@@ -26,6 +26,7 @@ from tacflight.exploration.goal_selection import (
     blend_point,
     first_in_sight,
     line_of_sight,
+    unexplored_floor,
     visible_unexplored,
 )
 from tacflight.mapping import FREE, OCCUPIED, VoxelMap
@@ -183,6 +184,26 @@ def test_a_partition_with_fewer_unexplored_voxels_than_the_floor_is_no_goal() ->
     assert not is_covered(part, only_first, ExplorationParams())
     with pytest.raises(ValueError, match="exploration.min_unexplored_voxels"):
         ExplorationParams(min_unexplored_voxels=-1)
+
+
+def test_the_floor_scales_down_with_a_small_partition() -> None:
+    # A 4^3 box (64 voxels) with 10 unexplored beside an 8^3 box (512) with 40 unexplored: a
+    # floor of 50 at most 1/8 of a partition's voxels asks 8 of the small box (a goal) and 50
+    # of the large one (no goal); the count alone asks 50 of both.
+    part = Partition(lo=np.array([[0, 0, 0], [4, 0, 0]]), hi=np.array([[4, 4, 4], [12, 8, 8]]),
+                     total=np.array([64, 512]), explored=np.array([54, 472]),
+                     occupied=np.zeros(2, dtype=np.int64), depth=np.ones(2, dtype=np.int64),
+                     origin_m=np.zeros(3), voxel_size_m=VOXEL)
+    scaled = ExplorationParams(min_unexplored_voxels=50, min_unexplored_fraction=0.125)
+    np.testing.assert_allclose(unexplored_floor(part, scaled), [8.0, 50.0])
+    assert sufficiently_unexplored(part, scaled).tolist() == [True, False]
+    count = ExplorationParams(min_unexplored_voxels=50)
+    assert sufficiently_unexplored(part, count).tolist() == [False, False]
+    assert not is_covered(part, np.ones(2, bool), scaled)
+    assert is_covered(part, np.ones(2, bool), count)
+    for bad in (0.0, -0.1, 1.5, float("nan")):
+        with pytest.raises(ValueError, match="exploration.min_unexplored_fraction"):
+            ExplorationParams(min_unexplored_fraction=bad)
 
 
 # --------------------------------------------------------------------------------------------
