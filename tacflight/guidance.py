@@ -1266,9 +1266,8 @@ class Guidance:
             decel = self.config.trajectory.max_accel_m_s2
             brake: Braking | PlanBraking | None = None
             pos = np.asarray(state.position_enu_m, dtype=float)
-            if along is not None and t < along.end_s and float(np.linalg.norm(
-                    along.state_at(t)[0:3] - pos)) <= PLAN_BRAKE_MAX_OFFSET_M:
-                brake = PlanBraking.along(along, t, decel, self._hold_yaw, decel)
+            if along is not None:
+                brake = PlanBraking.along(along, t, decel, self._hold_yaw, decel, pos)
             if brake is not None:
                 self.counters.plan_brakes += 1
             else:
@@ -1306,6 +1305,11 @@ class Guidance:
 # --------------------------------------------------------------------------------------------
 # Helpers
 # --------------------------------------------------------------------------------------------
+
+
+PLAN_BRAKE_MAX_OFFSET_M = 0.3
+"""A hold brakes along the last solution's path (:class:`PlanBraking`) only while the vehicle is
+within this much [m] of it (the tracking error in hard turns is 0.1-0.2 m)."""
 
 
 class _StopProfile:
@@ -1410,17 +1414,23 @@ class PlanBraking(_StopProfile):
 
     @classmethod
     def along(cls, solution: MpcSolution, t0_s: float, decel_m_s2: float, yaw_rad: float,
-              max_lateral_m_s2: float) -> PlanBraking | None:
-        """The stop along ``solution`` from ``t0_s``, or None where it cannot be one: the
-        plan is slower than ``Braking.MIN_SPEED_M_S`` there, its path from there is shorter
-        than the stop (v² / 2a), or it bends so sharply that the stop's centripetal
-        acceleration v² |dT/ds| would exceed ``max_lateral_m_s2`` somewhere."""
+              max_lateral_m_s2: float, position_m: np.ndarray | None = None
+              ) -> PlanBraking | None:
+        """The stop along ``solution`` from ``t0_s``, or None where it cannot be one:
+        ``t0_s`` lies outside the horizon, the vehicle at ``position_m`` (if given) is more
+        than ``PLAN_BRAKE_MAX_OFFSET_M`` from the plan's point then, the plan is slower than
+        ``Braking.MIN_SPEED_M_S`` there, its path from there is shorter than the stop
+        (v² / 2a), or it bends so sharply that the stop's centripetal acceleration
+        v² |dT/ds| would exceed ``max_lateral_m_s2`` somewhere."""
         if not solution.t0_s - 1e-9 <= t0_s < solution.end_s:
             return None
         times = np.arange(t0_s, solution.end_s + 0.5 * cls.SAMPLE_S, cls.SAMPLE_S)
         chi = solution.states_at(times)[0]
+        if position_m is not None and float(np.linalg.norm(
+                chi[0, 0:3] - np.asarray(position_m, dtype=float))) > PLAN_BRAKE_MAX_OFFSET_M:
+            return None
         speed = float(np.linalg.norm(chi[0, 3:6]))
-        if speed <= Braking.MIN_SPEED_M_S or len(times) < 3:
+        if speed <= Braking.MIN_SPEED_M_S:
             return None
         points = chi[:, 0:3]
         step = np.linalg.norm(np.diff(points, axis=0), axis=1)
@@ -1473,9 +1483,6 @@ class PlanBraking(_StopProfile):
         return _kinematic_setpoint(t_s, point, v * tangent, self.yaw_rad, 0.0, config,
                                    acceleration=-self.decel_m_s2 * tangent + v * v * bend)
 
-PLAN_BRAKE_MAX_OFFSET_M = 0.3
-"""A hold brakes along the last solution's path (:class:`PlanBraking`) only while the vehicle is
-within this much [m] of it (the tracking error in hard turns is 0.1-0.2 m)."""
 
 BLIND_STEP_M = 0.25
 """How far [m] the MPC may plan along a path whose direction lies outside the camera's view."""

@@ -314,7 +314,8 @@ def test_plan_braking_stops_on_the_plans_curve_where_v2_over_2a_puts_it() -> Non
 
 def test_plan_braking_is_none_where_the_plan_cannot_carry_the_stop() -> None:
     # Too slow to brake, a plan shorter than the stop, a bend too sharp for the lateral
-    # limit, or a start outside the plan's horizon: the hold brakes straight instead.
+    # limit, a start outside the plan's horizon, or a vehicle off the plan: the hold brakes
+    # straight instead.
     a = 2.0
     assert PlanBraking.along(_ArcPlan(0.0, 0.04, 1.0, 2.0), 0.0, a, 0.0,  # type: ignore
                              3.0) is None
@@ -326,6 +327,12 @@ def test_plan_braking_is_none_where_the_plan_cannot_carry_the_stop() -> None:
                              3.5) is not None
     assert PlanBraking.along(_ArcPlan(0.0, 1.0, 1.0, 2.0), 2.5, a, 0.0,  # type: ignore
                              3.0) is None
+    # The vehicle more than PLAN_BRAKE_MAX_OFFSET_M (0.3 m) off the plan's point (2, 1, 1).
+    arc = _ArcPlan(0.0, 1.0, 1.0, 2.0)
+    assert PlanBraking.along(arc, 0.0, a, 0.0, 3.0,  # type: ignore[arg-type]
+                             np.array([2.29, 1.0, 1.0])) is not None
+    assert PlanBraking.along(arc, 0.0, a, 0.0, 3.0,  # type: ignore[arg-type]
+                             np.array([2.0, 1.0, 1.31])) is None
 
 
 def test_the_hold_of_failed_solves_brakes_along_the_last_plan_while_on_it(
