@@ -280,8 +280,8 @@ class ExplorationParams:
     """Addition: a partition is sufficiently unexplored (a goal candidate, and one that keeps
     the mission going, Algorithm 1 line 2) only if it also holds at least this many unexplored
     voxels (0: the ratio alone, the paper's rule). With μ1 = 0.97 a 500-voxel leaf is a goal
-    with 15 voxels left. 50 took 11 % off the mission times of large rooms (README, "A floor
-    on a goal's unexplored voxels"), but a floor is blind to the leaf's size: in a room of
+    with 15 voxels left. 50 took 11 % off the mission times of large rooms (docs/missions.md, "A
+    floor on a goal's unexplored voxels"), but a floor is blind to the leaf's size: in a room of
     8 x 6 m most leaves hold 40-48 voxels and are never goals (see ``min_unexplored_fraction``;
     both presets set 50 with a fraction of 1/8). Integer in [0, 2^31 - 1]. Default 0."""
     min_unexplored_fraction: float = 1.0
