@@ -241,7 +241,8 @@ class Guidance:
         ``timing_keep`` calls are held, or all): ``map`` (a frame's integration), ``replan``
         (a replanning tick, of which ``map_to_planner``, ``goal_selection`` and ``path``),
         ``mpc`` (a solve; ``mpc_infeasible`` again for those that found nothing) and ``osqp``
-        (OSQP's run time of the solves in it, as OSQP reports it)."""
+        (OSQP's run time of the solves in it, as OSQP reports it). :data:`TOP_STAGES` are
+        those not nested in another."""
         self._unseen_layers, self._unseen_ball = self._unseen_geometry()
         self._unseen_zone = np.zeros(self.map.shape, dtype=bool)
         self._unseen_counted: np.ndarray | None = None  # what the zone was grown from
@@ -1305,6 +1306,12 @@ class Guidance:
 # --------------------------------------------------------------------------------------------
 # Helpers
 # --------------------------------------------------------------------------------------------
+
+
+TOP_STAGES = ("map", "replan", "mpc")
+"""The stages of :attr:`Guidance.times` that no other stage contains (``map_to_planner``,
+``goal_selection`` and ``path`` run inside ``replan``; ``osqp`` and ``mpc_infeasible`` inside
+``mpc``): their times add up to the time spent in timed stages."""
 
 
 PLAN_BRAKE_MAX_OFFSET_M = 0.3

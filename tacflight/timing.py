@@ -59,6 +59,12 @@ class StageTimes:
         totals = self._totals.get(stage)
         return float(totals[1]) if totals is not None else 0.0
 
+    def totals(self) -> dict[str, float]:
+        """Wall time of all calls of each stage so far [s], in the order first seen (take it
+        before and after a piece of work to see which stages the work spent its time in:
+        :func:`describe_spent`)."""
+        return {name: float(t[1]) for name, t in list(self._totals.items())}
+
     def summary(self, last: int | None = None) -> dict[str, dict[str, Any]]:
         """For each stage, in the order first seen: ``calls``, ``total_s`` and ``mean_ms`` of
         every call; ``p50_ms``, ``p99_ms`` and ``max_ms`` of its ``window_calls`` latest ones
@@ -94,3 +100,29 @@ def format_summary(summary: dict[str, dict[str, Any]], wall_s: float | None = No
                      f"{s['mean_ms']:>8.2f} {s['p50_ms']:>8.2f} {s['p99_ms']:>8.2f} "
                      f"{s['max_ms']:>9.2f}")
     return "\n".join(lines)
+
+
+def describe_spent(spent_s: float, before: dict[str, float], after: dict[str, float],
+                   top: tuple[str, ...], counters_before: dict[str, Any] | None = None,
+                   counters_after: dict[str, Any] | None = None) -> str:
+    """One line on what ``spent_s`` [s] of wall time went to: each stage whose total grew from
+    ``before`` to ``after`` (:meth:`StageTimes.totals`), largest first, in ms; what the
+    ``top`` stages (those not nested in another) leave unaccounted, as ``outside stages``;
+    and the counters that changed from ``counters_before`` to ``counters_after``, with their
+    change (e.g. ``mpc 812 ms, osqp 790 ms, replan 21 ms, outside stages 9 ms;
+    mpc_recovery_solves +1``)."""
+    grown = sorted(((after[k] - before.get(k, 0.0), k) for k in after
+                    if after[k] - before.get(k, 0.0) > 0.0), reverse=True)
+    parts = [f"{name} {1e3 * dt:.0f} ms" for dt, name in grown]
+    inside = sum(after.get(k, 0.0) - before.get(k, 0.0) for k in top)
+    parts.append(f"outside stages {1e3 * max(spent_s - inside, 0.0):.0f} ms")
+    text = ", ".join(parts)
+    if counters_before is not None and counters_after is not None:
+        moved = []
+        for k, v in counters_after.items():
+            old = counters_before.get(k, 0)
+            if isinstance(v, (int, float)) and not isinstance(v, bool) and v != old:
+                moved.append(f"{k} {v - old:+g}")
+        if moved:
+            text += "; " + ", ".join(moved)
+    return text

@@ -6,7 +6,7 @@ import time
 
 import pytest
 
-from tacflight.timing import StageTimes, format_summary
+from tacflight.timing import StageTimes, describe_spent, format_summary
 
 
 def test_summary_against_hand_computed_figures() -> None:
@@ -72,3 +72,30 @@ def test_keep_bounds_what_is_held_not_the_counts() -> None:
     assert times.summary(last=5)["map"]["p50_ms"] == pytest.approx(98.0)
     with pytest.raises(ValueError, match="keep"):
         StageTimes(keep=0)
+
+
+def test_totals_are_each_stages_wall_time_so_far() -> None:
+    times = StageTimes(keep=1)
+    assert times.totals() == {}
+    times.add("mpc", 0.25)
+    times.add("osqp", 0.2)
+    times.add("mpc", 0.5)
+    times.add("mpc", 0.125)  # beyond keep: still in the total
+    assert times.totals() == {"mpc": 0.875, "osqp": 0.2}
+
+
+def test_describe_spent_names_the_stages_that_grew_and_the_counters_that_moved() -> None:
+    before = {"map": 0.5, "replan": 2.0, "mpc": 4.0, "osqp": 3.0}
+    after = {"map": 0.5, "replan": 2.021, "mpc": 4.8, "osqp": 3.79, "path": 0.004}
+    text = describe_spent(0.84, before, after, ("map", "replan", "mpc"),
+                          {"mpc_solves": 10, "mpc_recovery_solves": 0, "frames": 3},
+                          {"mpc_solves": 11, "mpc_recovery_solves": 1, "frames": 3})
+    # Largest first, unchanged stages left out; what the top stages leave is "outside".
+    assert text == ("mpc 800 ms, osqp 790 ms, replan 21 ms, path 4 ms, outside stages 19 ms; "
+                    "mpc_solves +1, mpc_recovery_solves +1")
+
+
+def test_describe_spent_of_time_outside_every_stage() -> None:
+    same = {"mpc": 1.0}
+    assert describe_spent(3.0, same, dict(same), ("mpc",)) == "outside stages 3000 ms"
+

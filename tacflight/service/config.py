@@ -35,6 +35,7 @@ from typing import Any
 from tacflight.params import (
     Config,
     _check_int,
+    check_nonnegative,
     check_positive,
     check_vector,
     from_table,
@@ -96,6 +97,12 @@ class ServiceParams:
     planner_timeout_s: float = 2.0
     """No fresh guidance output for this long [s] (a planner stuck or failing): failsafe.
     > 0. Default 2."""
+    slow_tick_s: float = 0.5
+    """A guidance tick (a frame's integration and a step, on the worker thread) that takes
+    longer than this [s] is logged as a WARNING naming the stages it spent its time in and the
+    guidance counters it moved (``mpc_recovery_solves +1``...), at most one such line a second
+    (the others are counted in the next, and every one in the ``slow_ticks`` counter). >= 0;
+    0: never logged. Default 0.5 (five MPC periods, a quarter of ``planner_timeout_s``)."""
     planner_failures_to_hold: int = 10
     """MPC failures in a row after which the planner counts as failing. Integer in [1, 1000].
     Default 10."""
@@ -135,6 +142,7 @@ class ServiceParams:
                      "failsafe_land_after_s", "arm_timeout_s", "takeoff_timeout_s",
                      "checkpoint_interval_s", "shutdown_deadline_s", "time_scale"):
             check_positive(f"{p}.{name}", getattr(self, name))
+        check_nonnegative(f"{p}.slow_tick_s", self.slow_tick_s)
         if not (math.isfinite(self.setpoint_rate_hz) and self.setpoint_rate_hz >= 20.0):
             raise ValueError(f"{p}.setpoint_rate_hz must be >= 20, got "
                              f"{self.setpoint_rate_hz!r}")

@@ -54,7 +54,7 @@ from typing import Any
 
 import numpy as np
 
-from tacflight.guidance import Braking, Guidance, Phase
+from tacflight.guidance import TOP_STAGES, Braking, Guidance, Phase
 from tacflight.mapping import OCCUPIED
 from tacflight.messages import Pose, Setpoint, VehicleState, quat_multiply, quat_to_matrix
 from tacflight.service.checkpoint import (
@@ -66,6 +66,7 @@ from tacflight.service.checkpoint import (
 from tacflight.service.config import DaemonConfig
 from tacflight.service.systemd import SystemdNotifier
 from tacflight.service.worker import SerialWorker
+from tacflight.timing import describe_spent
 
 log = logging.getLogger("tacflight.daemon")
 
@@ -103,6 +104,9 @@ each guidance stage's last this many calls (:mod:`tacflight.timing`; about 20 s 
 solves), and the guidance holds no more than twice as many (its memory stays bounded over a
 long flight); counts and totals are of the whole flight."""
 
+SLOW_TICK_LOG_INTERVAL_S = 1.0
+"""At most one slow-tick warning (``service.slow_tick_s``) per this many wall seconds."""
+
 KEYFRAME_PERIOD_S = 5.0
 """Period [s, wall] of the whole-map keyframes in the ``map`` telemetry."""
 
@@ -127,6 +131,7 @@ class DaemonCounters:
     guidance_steps: int = 0
     guidance_errors: int = 0
     max_guidance_tick_s: float = 0.0
+    slow_ticks: int = 0
     failsafes: int = 0
     resumes: int = 0
     mode_reentries: int = 0
@@ -179,6 +184,8 @@ class FlightDaemon:
         self._last_setpoint_wall = 0.0
         self._infeasible_seen = 0
         self._infeasible_run = 0
+        self._slow_logged_wall = -math.inf
+        self._slow_unlogged = 0
         self._link_lost_at: float | None = None
         self._last_link_loss_wall = -math.inf
         self._requested_mode_wall = -math.inf
@@ -852,12 +859,33 @@ class FlightDaemon:
 
     def _guidance_tick(self, g: Guidance, t: float, state: VehicleState | None,
                        frame: tuple[Any, Pose] | None, step: bool) -> _Plan | None:
+        watch = self.sp.slow_tick_s > 0.0
+        before = (g.times.totals(), g.counters.as_dict()) if watch else None
         wall0 = time.perf_counter()
         try:
             return self._guidance_tick_inner(g, t, state, frame, step)
         finally:
-            self.counters.max_guidance_tick_s = max(self.counters.max_guidance_tick_s,
-                                                    time.perf_counter() - wall0)
+            spent = time.perf_counter() - wall0
+            self.counters.max_guidance_tick_s = max(self.counters.max_guidance_tick_s, spent)
+            if before is not None and spent * self.sp.time_scale > self.sp.slow_tick_s:
+                self._report_slow_tick(g, spent, *before)
+
+    def _report_slow_tick(self, g: Guidance, spent: float, times_before: dict[str, float],
+                          counters_before: dict[str, Any]) -> None:
+        """Count a tick slower than ``service.slow_tick_s`` and log what it spent its time on
+        (at most one line per ``SLOW_TICK_LOG_INTERVAL_S``; the others are counted in it)."""
+        self.counters.slow_ticks += 1
+        now = time.monotonic()
+        if now - self._slow_logged_wall < SLOW_TICK_LOG_INTERVAL_S:
+            self._slow_unlogged += 1
+            return
+        since = (f" ({self._slow_unlogged} more since the last of these lines)"
+                 if self._slow_unlogged else "")
+        self._slow_logged_wall, self._slow_unlogged = now, 0
+        log.warning("slow guidance tick: %.2f s of wall time (service.slow_tick_s %g s, "
+                    "time_scale %g): %s%s", spent, self.sp.slow_tick_s, self.sp.time_scale,
+                    describe_spent(spent, times_before, g.times.totals(), TOP_STAGES,
+                                   counters_before, g.counters.as_dict()), since)
 
     def _guidance_tick_inner(self, g: Guidance, t: float, state: VehicleState | None,
                              frame: tuple[Any, Pose] | None, step: bool) -> _Plan | None:

@@ -42,6 +42,7 @@ def test_defaults_without_a_file():
     ("[service]\nmap_max_m = [1.0, 1.0]\n", "service.map_max_m"),
     ("[service]\nmap_min_m = [0.0, 0.0, 0.5]\n", "service.map_min_m"),
     ("[service]\ncheckpoint_interval_s = -1.0\n", "service.checkpoint_interval_s"),
+    ("[service]\nslow_tick_s = -0.1\n", "service.slow_tick_s"),
     ("[service]\nno_such_key = 1\n", "service.no_such_key"),
     ("[service]\nauto_start = \"yes\"\n", "service.auto_start"),
     ("[mavlink]\nurl = \"carrier-pigeon://x\"\n", "mavlink.url"),

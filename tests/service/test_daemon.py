@@ -90,6 +90,8 @@ def test_setpoint_stream_holds_while_the_planner_is_slowed(tmp_path):
             # ... and the daemon held the vehicle: the planner had stopped answering.
             assert "planner not answering" in phases.reasons(), phases.seen
             assert d.counters.failsafes >= 1 and d.counters.resumes >= 1
+            # Each 3 s tick was a slow one (service.slow_tick_s, 0.5 s by default).
+            assert d.counters.slow_ticks >= 2, d.counters
             # The health telemetry says what the guidance's stages took: the percentiles of
             # their last calls, the counts of all.
             timing = d.health()["timing"]
