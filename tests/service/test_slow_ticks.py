@@ -82,13 +82,14 @@ def test_a_fast_tick_is_not_logged_and_zero_turns_the_log_off(tmp_path, caplog):
 
 
 def test_the_threshold_is_on_the_vehicle_clock(tmp_path):
-    # 0.04 s of wall time at time_scale 4 is 0.16 s of the sped-up vehicle's clock.
+    # 0.03 s of wall time at time_scale 10 is 0.3 s of the sped-up vehicle's clock; at 1 it
+    # is 0.03 s, a fifth of the threshold (room for a loaded machine's late wake-up).
     d = _daemon(tmp_path)
-    _with_slow_tick(d, 0.1, time_scale=4.0)
-    d._guidance_tick(_SlowGuidance(0.04), 1.0, _state(), None, True)
+    _with_slow_tick(d, 0.15, time_scale=10.0)
+    d._guidance_tick(_SlowGuidance(0.03), 1.0, _state(), None, True)
     assert d.counters.slow_ticks == 1
-    _with_slow_tick(d, 0.1, time_scale=1.0)
-    d._guidance_tick(_SlowGuidance(0.04), 1.0, _state(), None, True)
+    _with_slow_tick(d, 0.15, time_scale=1.0)
+    d._guidance_tick(_SlowGuidance(0.03), 1.0, _state(), None, True)
     assert d.counters.slow_ticks == 1
 
 
