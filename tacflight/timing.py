@@ -103,8 +103,8 @@ def format_summary(summary: dict[str, dict[str, Any]], wall_s: float | None = No
 
 
 def describe_spent(spent_s: float, before: dict[str, float], after: dict[str, float],
-                   top: tuple[str, ...], counters_before: dict[str, Any] | None = None,
-                   counters_after: dict[str, Any] | None = None) -> str:
+                   top: tuple[str, ...], counters_before: dict[str, int] | None = None,
+                   counters_after: dict[str, int] | None = None) -> str:
     """One line on what ``spent_s`` [s] of wall time went to: each stage whose total grew from
     ``before`` to ``after`` (:meth:`StageTimes.totals`), largest first, in ms; what the
     ``top`` stages (those not nested in another) leave unaccounted, as ``outside stages``;
@@ -118,11 +118,8 @@ def describe_spent(spent_s: float, before: dict[str, float], after: dict[str, fl
     parts.append(f"outside stages {1e3 * max(spent_s - inside, 0.0):.0f} ms")
     text = ", ".join(parts)
     if counters_before is not None and counters_after is not None:
-        moved = []
-        for k, v in counters_after.items():
-            old = counters_before.get(k, 0)
-            if isinstance(v, (int, float)) and not isinstance(v, bool) and v != old:
-                moved.append(f"{k} {v - old:+g}")
+        moved = [f"{k} {v - counters_before.get(k, 0):+d}"
+                 for k, v in counters_after.items() if v != counters_before.get(k, 0)]
         if moved:
             text += "; " + ", ".join(moved)
     return text

@@ -43,7 +43,7 @@ Given the leaves {P_i} of :func:`~tacflight.exploration.octree.partition`:
    (which an accessible partition has).
 
 Coverage (Algorithm 1, line 2): the map is covered when no accessible partition has an explored
-ratio below μ1 (among those that hold the floor of unexplored voxels of 1.).
+ratio below μ1 (among those that hold the floor of unexplored voxels of item 1).
 
 Viewable partitions (addition, :class:`ViewCone`): the planner keeps the vehicle to a band of
 heights, so in a hall taller than the band the partitions along the ceiling hold no reachable

@@ -871,7 +871,7 @@ class FlightDaemon:
                 self._report_slow_tick(g, spent, *before)
 
     def _report_slow_tick(self, g: Guidance, spent: float, times_before: dict[str, float],
-                          counters_before: dict[str, Any]) -> None:
+                          counters_before: dict[str, int]) -> None:
         """Count a tick slower than ``service.slow_tick_s`` and log what it spent its time on
         (at most one line per ``SLOW_TICK_LOG_INTERVAL_S``; the others are counted in it)."""
         self.counters.slow_ticks += 1

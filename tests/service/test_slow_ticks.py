@@ -14,6 +14,7 @@ from tacflight.guidance import GuidanceCounters, Phase
 from tacflight.messages import Setpoint, VehicleState, quat_from_euler
 from tacflight.service.daemon import FlightDaemon
 from tacflight.timing import StageTimes
+from tests.service.test_holds import _moving_setpoint
 from tests.service.test_resume_rules import _daemon
 
 
@@ -36,11 +37,7 @@ class _SlowGuidance:
             time.sleep(self.sleep_s)
         self.counters.mpc_solves += 1
         self.counters.mpc_recovery_solves += 1
-        return Setpoint(time_s=t, position_enu_m=np.zeros(3), vel_enu_m_s=np.zeros(3),
-                        acc_enu_m_s2=np.zeros(3), yaw_rad=0.0, yaw_rate_rad_s=0.0,
-                        thrust_n=10.0, quat_wxyz=quat_from_euler(0, 0, 0),
-                        roll_rad=0.0, pitch_rad=0.0, body_rates_rad_s=np.zeros(3),
-                        rotor_thrusts_n=np.full(4, 2.5))
+        return _moving_setpoint(t, np.zeros(3), np.zeros(3))
 
     def planned_setpoints(self) -> list[Setpoint]:
         return []
