@@ -170,7 +170,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:  # type: ignore[ty
     sim.add_argument("--json", metavar="PATH", help="also write the figures as JSON")
     sim.add_argument("--plot", metavar="PATH",
                      help="draw the trajectory and the explored floor map (needs matplotlib)")
-    sim.add_argument("--save-map", metavar="PATH", help="save the map (.npz)")
+    sim.add_argument("--save-map", metavar="PATH",
+                     help="save the map: PATH.bt as an OctoMap tree (octovis), else .npz")
     sim.add_argument("--max-sim-time", type=float, default=1800.0,
                      help="give up after this much sim time [s] (1800)")
     sim.add_argument("--planner", choices=("tactical", "frontier"), default="tactical",

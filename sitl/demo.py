@@ -17,7 +17,8 @@ listening on a free loopback port; no multicast scouting, nothing leaves 127.0.0
 The figures come from ground truth: the SITL writes its true track and collisions on exit
 (``--record``), and the daemon's last checkpoint holds the map it built, whose coverage is
 counted against the world's observable voxels (the daemon's grid is the world's grid shifted
-by the boot pose, voxel for voxel).
+by the boot pose, voxel for voxel). ``map_file`` is the map the daemon saved on landing, an
+OctoMap tree to open in ``octovis`` (in the SITL's local frame).
 """
 
 from __future__ import annotations
@@ -212,7 +213,7 @@ def run_demo(world_name: str | None = None, preset: str = "tactical-greedy", *,
     from sitl.metrics import Track, coverage_counts, mission_metrics
     from sitl.world import DEFAULT_WORLD, load_world
     from tacflight.params import load_config, resolve_config_path
-    from tacflight.service.checkpoint import checkpoint_path, load_checkpoint
+    from tacflight.service.checkpoint import checkpoint_path, load_checkpoint, map_file_path
 
     world_name = world_name or DEFAULT_WORLD
     world = load_world(world_name)
@@ -287,6 +288,7 @@ def run_demo(world_name: str | None = None, preset: str = "tactical-greedy", *,
     figures: dict[str, Any] = {"world": str(world_name), "preset": preset,
                                "voxel_size_m": config.map.voxel_size_m}
     ckpt_file = checkpoint_path(ckpt_dir, DEMO_VEHICLE_ID)
+    map_file = map_file_path(ckpt_dir, DEMO_VEHICLE_ID)
     events: dict[str, float] = {}
     explored_obs, observable = 0, 1
     if ckpt_file.is_file():
@@ -313,6 +315,7 @@ def run_demo(world_name: str | None = None, preset: str = "tactical-greedy", *,
         "daemon_exit_status": status,
         "terminated": "covered" if "covered" in events and status == 0 else "incomplete",
         "workdir": str(work),
+        "map_file": str(map_file) if map_file.exists() else None,
     })
     topics = dict(watch.topics) if watch is not None else {}
     health = topics.get("health")

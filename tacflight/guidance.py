@@ -35,7 +35,9 @@ The goal source is Algorithm 1 (:class:`~tacflight.exploration.GoalSelector`) by
 any object with its ``select``/``goal_detected`` interface works, e.g. the nearest-frontier
 baseline :class:`~tacflight.exploration.frontier.FrontierSelector`.
 
-:func:`save_map` / :func:`load_map` keep a map in tacflight's own ``.npz`` format.
+:func:`save_map` / :func:`load_map` keep a map in tacflight's own ``.npz`` format;
+:func:`save_map` also writes OctoMap's ``.bt``, for ``octovis``
+(:mod:`tacflight.mapping.octomap_io`).
 """
 
 from __future__ import annotations
@@ -57,6 +59,7 @@ from tacflight.exploration.goal_selection import first_in_sight
 from tacflight.mapping import FREE, OCCUPIED, UNEXPLORED, VoxelMap
 from tacflight.mapping.cover import CoverField, CoverView
 from tacflight.mapping.grid import VoxelGrid
+from tacflight.mapping.octomap_io import write_bt
 from tacflight.messages import DepthFrame, Pose, Setpoint, VehicleState, quat_from_euler
 from tacflight.params import Config, MapParams
 from tacflight.planning import GoalUnreachable, LpaStarPlanner, PlanTimeout, StartOccupied
@@ -1299,7 +1302,8 @@ class Guidance:
     # ----------------------------------------------------------------------------------------
 
     def save_map(self, path: str | Path) -> Path:
-        """Write the map in tacflight's ``.npz`` format (:func:`save_map`)."""
+        """Write the map: OctoMap's ``.bt`` for a path ending in ``.bt``, else tacflight's
+        ``.npz`` (:func:`save_map`)."""
         return save_map(self.map, path)
 
 
@@ -1576,10 +1580,15 @@ def _kinematic_setpoint(t: float, position: np.ndarray, velocity: np.ndarray, ya
 
 
 def save_map(voxel_map: VoxelMap, path: str | Path) -> Path:
-    """Save a map as ``.npz``: ``format_version``, ``state`` (nx, ny, nz) uint8, ``log_odds``
-    (nx, ny, nz) float32, ``origin_m`` (3,), ``voxel_size_m``, ``bounds_min_m``,
-    ``bounds_max_m`` and the log-odds parameters. Returns the path written."""
+    """Save a map. A path ending in ``.bt``: an OctoMap binary tree of the voxel states, for
+    ``octovis`` (:func:`~tacflight.mapping.octomap_io.write_bt`; states only, and
+    :func:`load_map` does not read it). Any other: ``.npz`` (the suffix made so), with
+    ``format_version``, ``state`` (nx, ny, nz) uint8, ``log_odds`` (nx, ny, nz) float32,
+    ``origin_m`` (3,), ``voxel_size_m``, ``bounds_min_m``, ``bounds_max_m`` and the log-odds
+    parameters. Returns the path written."""
     path = Path(path)
+    if path.suffix == ".bt":
+        return write_bt(voxel_map, path)
     if path.suffix != ".npz":
         path = path.with_suffix(".npz")
     path.parent.mkdir(parents=True, exist_ok=True)

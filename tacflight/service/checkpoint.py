@@ -68,6 +68,12 @@ def checkpoint_path(directory: str | Path, vehicle_id: str) -> Path:
     return Path(directory) / f"{vehicle_id}.ckpt.npz"
 
 
+def map_file_path(directory: str | Path, vehicle_id: str) -> Path:
+    """Where the daemon saves the map of ``vehicle_id``'s last mission in ``directory``, as an
+    OctoMap tree for ``octovis`` (:mod:`tacflight.mapping.octomap_io`)."""
+    return Path(directory) / f"{vehicle_id}.bt"
+
+
 def encode_checkpoint(state: np.ndarray, bounds_min_m: Any, bounds_max_m: Any,
                       voxel_size_m: float, mission: MissionCheckpoint) -> bytes:
     """The bytes of a checkpoint file (module docstring)."""

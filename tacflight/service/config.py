@@ -115,7 +115,8 @@ class ServiceParams:
     """Take-off must reach the home height within this time [s], or the daemon lands.
     > 0. Default 30."""
     checkpoint_dir: str = "/var/lib/tacflight"
-    """Directory of the checkpoints (systemd's StateDirectory). Default /var/lib/tacflight."""
+    """Directory of the checkpoints (systemd's StateDirectory), and of the map saved on landing
+    (``<vehicle-id>.bt``, OctoMap's format). Default /var/lib/tacflight."""
     checkpoint_interval_s: float = 5.0
     """Checkpoint period [s, wall]; a crash loses at most this much map. > 0. Default 5."""
     resume: bool = True

@@ -26,7 +26,8 @@ DaemonConfig` and runs it until SIGTERM. Tasks (one task group, DESIGN.md princi
   resume, return, land) from the ground station.
 * **checkpoints**: every ``service.checkpoint_interval_s`` the map and mission state are
   written atomically (:mod:`tacflight.service.checkpoint`); after a restart with the vehicle
-  in the air the mission resumes from the checkpoint.
+  in the air the mission resumes from the checkpoint. Once landed, the map also goes to
+  ``<checkpoint_dir>/<vehicle-id>.bt``, an OctoMap tree for ``octovis``.
 * **systemd**: READY once the link and zenoh are up, WATCHDOG while the setpoint task is alive,
   STATUS with the mission phase, STOPPING on shutdown.
 
@@ -56,12 +57,15 @@ import numpy as np
 
 from tacflight.guidance import TOP_STAGES, Braking, Guidance, Phase
 from tacflight.mapping import OCCUPIED
+from tacflight.mapping.octomap_io import encode_bt
 from tacflight.messages import Pose, Setpoint, VehicleState, quat_multiply, quat_to_matrix
 from tacflight.service.checkpoint import (
     MissionCheckpoint,
     checkpoint_path,
     load_checkpoint,
+    map_file_path,
     save_checkpoint,
+    write_atomic,
 )
 from tacflight.service.config import DaemonConfig
 from tacflight.service.systemd import SystemdNotifier
@@ -137,6 +141,7 @@ class DaemonCounters:
     mode_reentries: int = 0
     checkpoints: int = 0
     checkpoint_errors: int = 0
+    map_file_errors: int = 0
     commands: int = 0
     commands_rejected: int = 0
 
@@ -746,6 +751,7 @@ class FlightDaemon:
                 break
             await asyncio.sleep(0.1)
         await self._write_checkpoint()
+        await self._write_map_file()
         self._set_phase(MissionPhase.LANDED, "disarmed")
 
     # ----------------------------------------------------------------------------------------
@@ -1074,6 +1080,25 @@ class FlightDaemon:
             log.exception("checkpoint failed")
             return None
         self.counters.checkpoints += 1
+        return path
+
+    async def _write_map_file(self) -> Path | None:
+        """Save the map as an OctoMap tree (:func:`~tacflight.service.checkpoint.map_file_path`),
+        atomically; a failure is logged and counted (``map_file_errors``), never raised."""
+        g = self.guidance
+        if g is None:
+            return None
+        try:
+            state, origin, voxel = await self._worker.submit(
+                lambda: (np.array(g.map.state, copy=True), g.map.grid.origin.copy(),
+                         g.map.voxel_size_m))
+            path = map_file_path(self.sp.checkpoint_dir, self.sp.vehicle_id)
+            await asyncio.to_thread(lambda: write_atomic(path, encode_bt(state, origin, voxel)))
+        except Exception:
+            self.counters.map_file_errors += 1
+            log.exception("saving the map failed")
+            return None
+        log.info("map saved for octovis: %s", path)
         return path
 
     async def _checkpoint_task(self) -> None:

@@ -13,10 +13,12 @@ import json
 import re
 import signal
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
 
+from tacflight.mapping import OCCUPIED
 from tacflight.service.checkpoint import checkpoint_path, load_checkpoint
 from tacflight.service.daemon import TIMING_WINDOW_CALLS, MissionPhase
 from tests.service.rig import Rig, running_daemon, wait_for, wait_for_log
@@ -314,3 +316,12 @@ def test_demo_flies_the_test_room_to_landing_and_the_ground_sees_it(tmp_path):
     assert len(view.trail) > 20
     assert view.map is not None
     assert np.count_nonzero(view.map.state) >= 0.9 * result.topics["coverage"]["explored_voxels"]
+    # On landing the daemon saved the map for octovis: OctoMap reads it, the checkpoint's map.
+    from tests.mapping.test_octomap_io import _read_states
+
+    assert f["map_file"] == str(result.workdir / "state" / "demo.bt")
+    ckpt = load_checkpoint(checkpoint_path(result.workdir / "state", "demo"))
+    saved = _read_states(Path(f["map_file"]), np.asarray(ckpt.bounds_min_m), ckpt.state.shape)
+    # (A frame may land between the two writes.)
+    assert np.mean(saved == ckpt.state) > 0.99
+    assert np.count_nonzero(saved == OCCUPIED) > 1000

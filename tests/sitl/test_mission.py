@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 
+import numpy as np
 import pytest
 
 from sitl.mission import WALL_KEYS, run_mission
@@ -72,6 +73,27 @@ def test_same_seed_same_figures() -> None:
 def test_unknown_planner_is_an_error() -> None:
     with pytest.raises(ValueError, match="planner"):
         run_mission(load_world("test_room"), load_config(None), planner="nope")
+
+
+@pytest.mark.slow
+def test_sim_saves_the_map_for_octovis_and_as_npz(tmp_path, capsys) -> None:
+    # `tacflight sim --save-map` writes OctoMap's .bt for a .bt path, tacflight's .npz else;
+    # the same (deterministic) flight gives the same voxel states in both. A mission cut
+    # short by --max-sim-time (exit status 1) still saves what it mapped.
+    from tacflight.cli import main
+    from tacflight.guidance import load_map
+    from tacflight.mapping import OCCUPIED
+    from tests.mapping.test_octomap_io import _read_states
+
+    args = ["sim", "--world", "test_room", "--max-sim-time", "15"]
+    assert main([*args, "--save-map", str(tmp_path / "map.bt")]) == 1
+    assert main([*args, "--save-map", str(tmp_path / "map")]) == 1
+    printed = capsys.readouterr().out
+    assert f"map: {tmp_path / 'map.bt'}" in printed and f"map: {tmp_path / 'map.npz'}" in printed
+    npz = load_map(tmp_path / "map.npz")
+    assert np.count_nonzero(npz.state == OCCUPIED) > 100
+    states = _read_states(tmp_path / "map.bt", npz.grid.origin, npz.state.shape)
+    np.testing.assert_array_equal(states, npz.state)
 
 
 def tall_room():
