@@ -4,8 +4,9 @@ The view-model, :class:`GroundView`, takes samples (``on_sample(key, payload)``)
 liveliness changes and keeps one :class:`VehicleView` per vehicle id: the latest state, phase,
 coverage, goal, path, trajectory and health, the trail flown so far, and the voxel map
 accumulated from the ``map`` updates (:class:`MapAccumulator`). It does no I/O, so it is
-tested without a network; :func:`render_text` and :func:`format_line` turn it into text and
-:func:`write_snapshot` into a PNG (matplotlib, the ``plot`` extra).
+tested without a network; :func:`render_text` and :func:`format_line` turn it into text,
+:func:`write_snapshot` into a PNG (matplotlib, the ``plot`` extra), and :func:`write_map_bt`
+a vehicle's map into an OctoMap tree for ``octovis``.
 
 The command (:func:`register`, :func:`run_ground`) opens a zenoh session
 (:mod:`tacflight.service.zenoh_io`) to the given endpoints, subscribes to every telemetry topic
@@ -35,6 +36,7 @@ from typing import Any, TextIO
 
 import numpy as np
 
+from tacflight.mapping.octomap_io import encode_bt
 from tacflight.mapping.voxel_map import FREE, OCCUPIED, UNEXPLORED
 from tacflight.service.zenoh_io import (
     ALIVE_TOPIC,
@@ -486,6 +488,35 @@ def write_snapshot(view: GroundView, path: str | Path, *, vehicle_id: str | None
     return out
 
 
+def write_map_bt(view: GroundView, path: str | Path, *, vehicle_id: str | None = None) -> Path:
+    """Write the map received from ``vehicle_id`` (None: from the only vehicle that sent one)
+    as an OctoMap ``.bt`` tree (:mod:`tacflight.mapping.octomap_io`; the suffix is made
+    ``.bt``). Returns the path. ``ValueError`` naming what is missing: no telemetry or no map
+    from that vehicle, or maps from several vehicles and none chosen."""
+    with view.lock:
+        if vehicle_id is not None:
+            v = view.vehicles.get(vehicle_id)
+            if v is None:
+                raise ValueError(f"no telemetry from vehicle {vehicle_id!r}")
+            m = v.map
+            if m is None:
+                raise ValueError(f"no map from vehicle {vehicle_id!r} yet")
+        else:
+            maps = {vid: v.map for vid, v in view.vehicles.items() if v.map is not None}
+            if len(maps) != 1:
+                raise ValueError("no map received yet" if not maps else
+                                 f"maps from {len(maps)} vehicles ({', '.join(sorted(maps))}): "
+                                 f"choose one with --vehicle")
+            (m,) = maps.values()
+        state, origin, voxel = m.grid_state.copy(), m.origin_m, m.voxel_size_m
+    out = Path(path)
+    if out.suffix != ".bt":
+        out = out.with_suffix(".bt")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_bytes(encode_bt(state, origin, voxel))
+    return out
+
+
 def _points_xy(points: Any) -> np.ndarray:
     arr = np.asarray([[np.nan if c is None else c for c in p] for p in points], dtype=float)
     return arr.reshape(-1, 3)
@@ -593,9 +624,10 @@ def _wanted_ready(view: GroundView, vehicle_id: str | None, need_map: bool) -> b
 def run_ground(args: argparse.Namespace, *, out: TextIO | None = None,
                stop: threading.Event | None = None) -> int:
     """Run the ground station as ``args`` say (:func:`register` lists the flags); returns the
-    exit status: 0, or 1 when the session cannot be opened, ``--once`` received nothing or
-    ``--command`` found no vehicle listening. ``out``: where the view goes (stdout);
-    ``stop``: set it to end the run (SIGINT and SIGTERM set it too)."""
+    exit status: 0, or 1 when the session cannot be opened, ``--once`` received nothing,
+    ``--command`` found no vehicle listening or ``--save-map`` had no map to save. ``out``:
+    where the view goes (stdout); ``stop``: set it to end the run (SIGINT and SIGTERM set it
+    too)."""
     out = sys.stdout if out is None else out
     stop = threading.Event() if stop is None else stop
     if args.command is not None and args.vehicle is None:
@@ -632,6 +664,14 @@ def run_ground(args: argparse.Namespace, *, out: TextIO | None = None,
             written = write_snapshot(view, args.snapshot, vehicle_id=args.vehicle
                                      if args.vehicle in view.vehicles else None)
             log.info("snapshot written to %s", written)
+        if args.save_map is not None:
+            try:
+                written = write_map_bt(view, args.save_map, vehicle_id=args.vehicle)
+            except ValueError as exc:
+                log.error("map not saved: %s", exc)
+                status = 1
+            else:
+                log.info("map written to %s", written)
     finally:
         restore()
         for sub in subs:
@@ -655,7 +695,8 @@ def _view_loop(view: GroundView, args: argparse.Namespace, out: TextIO,
             break
         stop.wait(period if remaining is None else min(period, remaining))
         if args.once:
-            if _wanted_ready(view, args.vehicle, args.snapshot is not None):
+            need_map = args.snapshot is not None or args.save_map is not None
+            if _wanted_ready(view, args.vehicle, need_map):
                 out.write(render_text(view) + "\n")
                 out.flush()
                 return 0
@@ -729,9 +770,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:  # type: ignore[ty
                    help="private key of --tls-cert")
     p.add_argument("--snapshot", metavar="PATH", default=None,
                    help="at the end, write a PNG of the map and trajectory so far")
+    p.add_argument("--save-map", metavar="PATH", default=None,
+                   help="at the end, write the map received so far as an OctoMap tree "
+                        "(PATH.bt, for octovis; --vehicle when several vehicles report)")
     p.add_argument("--once", action="store_true",
-                   help="print the view once telemetry (and, with --snapshot, a map) has "
-                        "arrived, then exit (waits at most --duration, default 10 s)")
+                   help="print the view once telemetry (and, with --snapshot or --save-map, "
+                        "a map) has arrived, then exit (waits at most --duration, default "
+                        "10 s)")
     p.add_argument("--duration", metavar="S", type=float, default=None,
                    help="run for S seconds (default: until Ctrl-C)")
     p.add_argument("--refresh-hz", metavar="HZ", type=float, default=2.0,
@@ -744,4 +789,4 @@ def register(subparsers: argparse._SubParsersAction) -> None:  # type: ignore[ty
 
 __all__ = ["MAX_GROUND_MAP_VOXELS", "GroundView", "MapAccumulator",
            "VehicleView", "floor_projection", "format_line", "ground_params", "register",
-           "render_text", "run_ground", "subscribe_view", "write_snapshot"]
+           "render_text", "run_ground", "subscribe_view", "write_map_bt", "write_snapshot"]

@@ -24,9 +24,9 @@ def _grid(seed: int = 1) -> np.ndarray:
     return state
 
 
-def _centres(origin: np.ndarray, shape: tuple[int, ...]) -> np.ndarray:
+def _centres(origin: np.ndarray, shape: tuple[int, ...], voxel: float = H) -> np.ndarray:
     ijk = np.stack(np.meshgrid(*(np.arange(n) for n in shape), indexing="ij"), -1)
-    return origin + (ijk.reshape(-1, 3) + 0.5) * H
+    return origin + (ijk.reshape(-1, 3) + 0.5) * voxel
 
 
 def _library_bt(state: np.ndarray, origin: np.ndarray, path: Path) -> bytes:
@@ -47,16 +47,17 @@ def _fields(data: bytes) -> tuple[dict[str, str], bytes]:
     return dict(line.split(" ", 1) for line in lines if not line.startswith("#")), tree
 
 
-def _read_states(path: Path, origin: np.ndarray, shape: tuple[int, ...]) -> np.ndarray:
+def _read_states(path: Path, origin: np.ndarray, shape: tuple[int, ...],
+                 voxel: float = H) -> np.ndarray:
     """The state OctoMap's reader gives each voxel centre of the grid (origin ``origin``,
-    voxel edge 0.2 m, ``shape``) from the ``.bt`` file ``path``; a centre on a face of
+    voxel edge ``voxel``, ``shape``) from the ``.bt`` file ``path``; a centre on a face of
     OctoMap's voxels is looked up in the voxel above it, where the writer puts it."""
     tree = octomap.OcTree(1.0)  # the file's resolution replaces it
     assert tree.readBinary(str(path).encode())  # False on a node count that does not add up
-    assert tree.getResolution() == pytest.approx(H)
+    assert tree.getResolution() == pytest.approx(voxel)
     assert tree.size() == int(_fields(path.read_bytes())[0]["size"])
     out = np.empty(int(np.prod(shape)), dtype=np.uint8)
-    for n, c in enumerate(_centres(origin, shape) + 1e-3 * H):
+    for n, c in enumerate(_centres(origin, shape, voxel) + 1e-3 * voxel):
         node = tree.search(c)
         try:
             out[n] = OCCUPIED if tree.isNodeOccupied(node) else FREE

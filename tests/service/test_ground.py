@@ -330,6 +330,43 @@ def test_cli_once_prints_the_view_and_writes_a_snapshot(live, tmp_path):
     assert snap.stat().st_size > 1000 and _png_size(snap) == (500, 600)
 
 
+def test_cli_saves_the_received_map_for_octovis(live, tmp_path):
+    # --save-map writes the map as it arrived (room_state) as an OctoMap tree.
+    from tests.mapping.test_octomap_io import _read_states
+
+    port = free_port()
+    live("uav7", port, 2.0)
+    status = gs.run_ground(_args("--connect", f"tcp/127.0.0.1:{port}", "--once", "--duration",
+                                 "8", "--save-map", str(tmp_path / "uav7")), out=io.StringIO())
+    assert status == 0
+    saved = _read_states(tmp_path / "uav7.bt", GRID.origin, GRID.shape, GRID.voxel_size_m)
+    np.testing.assert_array_equal(saved, room_state())
+
+
+def test_saving_the_map_names_what_is_missing(tmp_path):
+    from tests.mapping.test_octomap_io import _read_states
+
+    view = gs.GroundView()
+    with pytest.raises(ValueError, match="no map received yet"):
+        gs.write_map_bt(view, tmp_path / "m.bt")
+    with pytest.raises(ValueError, match="no telemetry from vehicle 'uav9'"):
+        gs.write_map_bt(view, tmp_path / "m.bt", vehicle_id="uav9")
+    for vid in ("uav1", "uav2"):
+        view.vehicles[vid] = gs.VehicleView(vid)
+    with pytest.raises(ValueError, match="no map from vehicle 'uav1' yet"):
+        gs.write_map_bt(view, tmp_path / "m.bt", vehicle_id="uav1")
+    for vid in ("uav1", "uav2"):
+        view.vehicles[vid].map = gs.MapAccumulator(
+            GRID.shape, GRID.origin_m, GRID.voxel_size_m, room_state().reshape(-1).copy())
+    with pytest.raises(ValueError, match=r"2 vehicles \(uav1, uav2\): choose one with --vehicle"):
+        gs.write_map_bt(view, tmp_path / "m.bt")
+    view.vehicles["uav2"].map.state[:] = 1  # uav2's map differs: all free
+    written = gs.write_map_bt(view, tmp_path / "m", vehicle_id="uav2")
+    assert written == tmp_path / "m.bt"
+    saved = _read_states(written, GRID.origin, GRID.shape, GRID.voxel_size_m)
+    assert np.all(saved == 1)
+
+
 def test_cli_log_lines_when_not_a_terminal(live):
     port = free_port()
     live("uav3", port, 2.0)
