@@ -17,6 +17,10 @@
   it tells how far from O a mission there can keep on average (the bundled worlds at 1.2 m,
   with the planner's clearance of 0.4 m: office 0.92 m, hall 1.48 m, warehouse 1.31 m; no
   flight in them comes near the paper's 3.92 m, whose world must have been far more open).
+  Nor is it a matter of taking O as the paper defines it, the occupied voxels explored so
+  far: against the map's O at each sample (the floor layer left out), the office's Table I
+  missions score 0.75 m (tactical) and 1.00 m (reckless), the same ratio as here (0.69 and
+  0.93 m); the camera maps the walls around the vehicle long before it flies past them.
 * ``exploration_rate_*``: the explored observable voxels (volume) per second of mission time.
 * ``heading_reversals``: reversals of the horizontal direction of travel (> 135° over 1 m
   windows) from take-off to coverage.
