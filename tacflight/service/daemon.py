@@ -26,7 +26,8 @@ DaemonConfig` and runs it until SIGTERM. Tasks (one task group, DESIGN.md princi
   resume, return, land) from the ground station.
 * **checkpoints**: every ``service.checkpoint_interval_s`` the map and mission state are
   written atomically (:mod:`tacflight.service.checkpoint`); after a restart with the vehicle
-  in the air the mission resumes from the checkpoint. Once landed, the map also goes to
+  in the air the mission resumes from the checkpoint. When a mission ends (landed by the
+  daemon, or by a pilot who took over), the map also goes to
   ``<checkpoint_dir>/<vehicle-id>.bt``, an OctoMap tree for ``octovis``.
 * **systemd**: READY once the link and zenoh are up, WATCHDOG while the setpoint task is alive,
   STATUS with the mission phase, STOPPING on shutdown.
@@ -366,6 +367,7 @@ class FlightDaemon:
             await asyncio.sleep(0.05)
         if self.sp.resume and await self._try_resume():
             await self._fly_until_landed()
+            await self._write_map_file()
             self.done.set()
             if self.sp.exit_when_done:
                 self._stop.set()
@@ -382,6 +384,7 @@ class FlightDaemon:
                 await self.sleep(5.0)
                 continue
             await self._fly_until_landed()
+            await self._write_map_file()
             self.done.set()
             if self.sp.exit_when_done:
                 self._stop.set()
@@ -751,7 +754,6 @@ class FlightDaemon:
                 break
             await asyncio.sleep(0.1)
         await self._write_checkpoint()
-        await self._write_map_file()
         self._set_phase(MissionPhase.LANDED, "disarmed")
 
     # ----------------------------------------------------------------------------------------

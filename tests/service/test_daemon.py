@@ -19,7 +19,7 @@ import numpy as np
 import pytest
 
 from tacflight.mapping import OCCUPIED
-from tacflight.service.checkpoint import checkpoint_path, load_checkpoint
+from tacflight.service.checkpoint import checkpoint_path, load_checkpoint, map_file_path
 from tacflight.service.daemon import TIMING_WINDOW_CALLS, MissionPhase
 from tests.service.rig import Rig, running_daemon, wait_for, wait_for_log
 
@@ -190,6 +190,10 @@ def test_each_lost_input_holds_then_resumes_and_a_long_loss_lands(tmp_path):
                 await wait_for(lambda: d.phase in (MissionPhase.FAILSAFE_LAND,
                                                    MissionPhase.LANDED), 30, "failsafe landing")
                 await wait_for(lambda: d.phase is MissionPhase.LANDED, 60, "landed")
+                # The mission ended: its map is saved for octovis, landed by a failsafe too.
+                map_file = map_file_path(d.sp.checkpoint_dir, d.sp.vehicle_id)
+                await wait_for(map_file.exists, 10, "the map saved")
+                assert map_file.read_bytes().startswith(b"# Octomap OcTree binary file\n")
                 phases.task.cancel()
         finally:
             await rig.stop_relay()
