@@ -153,6 +153,22 @@ class MapParams:
     """The end point of a ray is taken this far beyond the measured range [m], so that a surface
     lying exactly on a voxel face marks the voxel behind it (the obstacle's), not the free voxel in
     front. Default 0.001; must stay well below the voxel size."""
+    depth_noise_std_m: float = 0.0
+    """The depth noise the map assumes of its camera: the standard deviation at 1 m [m],
+    growing with the square of the depth as a stereo camera's does (σ(d) = depth_noise_std_m ·
+    d², the model ``camera.noise_std_m`` simulates). With it, a return clears free space only
+    up to its range less ``depth_noise_margin_sigmas`` σ (so that a return that noise carried
+    past a surface does not clear the surface's voxel), and marks a hit only while σ is at most
+    ``max_hit_noise_voxels`` voxels (beyond, it cannot place the surface within a voxel or
+    two). Set it for a real camera (a RealSense D435 is specified at 2 % of the depth at 2 m,
+    0.01; typically about half that). Default 0: depths are exact (the paper's camera)."""
+    depth_noise_margin_sigmas: float = 3.0
+    """How many σ of depth noise short of its range a return stops clearing free space (with
+    ``depth_noise_std_m``). >= 0. Default 3."""
+    max_hit_noise_voxels: float = 0.5
+    """A return whose depth noise σ exceeds this many voxels is no hit (with
+    ``depth_noise_std_m``; it still clears free space). > 0. Default 0.5: with the D435's
+    0.01 m at 1 m and 0.2 m voxels, hits up to 3.2 m."""
 
     def __post_init__(self) -> None:
         check_positive("map.voxel_size_m", self.voxel_size_m)
@@ -173,6 +189,9 @@ class MapParams:
         check_range("map.log_odds_min", self.log_odds_min, -20.0, 0.0, hi_open=True)
         check_range("map.log_odds_max", self.log_odds_max, 0.0, 20.0, lo_open=True)
         check_range("map.hit_offset_m", self.hit_offset_m, 0.0, 0.25 * self.voxel_size_m)
+        check_nonnegative("map.depth_noise_std_m", self.depth_noise_std_m)
+        check_nonnegative("map.depth_noise_margin_sigmas", self.depth_noise_margin_sigmas)
+        check_positive("map.max_hit_noise_voxels", self.max_hit_noise_voxels)
 
     def with_bounds(
         self, bounds_min_m: tuple[float, float, float], bounds_max_m: tuple[float, float, float]

@@ -19,6 +19,13 @@ How a frame is integrated
   with the image resolution.
 * A pixel of depth 0, or closer than ``min_range_m``, carries no measurement (depth cameras
   report 0 where they have no data) and clears nothing.
+* With a depth noise model (``MapParams.depth_noise_std_m``; off by default), a return clears
+  free space only up to its range less ``depth_noise_margin_sigmas`` standard deviations of
+  its noise, and is a hit only while that deviation is at most ``max_hit_noise_voxels``
+  voxels. A stereo camera's noise grows with the square of the depth: without the margin,
+  the returns that noise carries past a surface clear the surface's voxel (a desk top seen
+  at a grazing angle from a few metres was cleared so, and the vehicle came down on it);
+  without the bound, far returns scatter phantom obstacles over open space and doorways.
 * In one frame each voxel is updated at most once, and a hit wins over a miss (OctoMap's rule,
   so that grazing rays do not punch holes into surfaces).
 
@@ -240,7 +247,23 @@ class VoxelMap:
             hit = (depth > 0) & (ranges >= np.float32(camera.min_range_m)) & (ranges <= max_range)
             no_return = np.isnan(depth) | (ranges > max_range)
         # Free range per pixel: up to the hit, or up to max range when there is no return.
-        free_range = np.where(hit, ranges, np.where(no_return, max_range, np.float32(0)))
+        free_to = ranges
+        noise = self.params.depth_noise_std_m
+        if noise > 0.0:
+            # The camera's noise model: a return clears only up to n sigma short of its range,
+            # and is a hit only while sigma stays within the hit bound (module docstring).
+            with np.errstate(invalid="ignore"):
+                sigma = np.float32(noise) * depth * depth * cache.range_scale
+                free_to = np.maximum(
+                    ranges - np.float32(self.params.depth_noise_margin_sigmas) * sigma,
+                    np.float32(0))
+                returned = hit
+                hit = returned & (sigma <= np.float32(self.params.max_hit_noise_voxels *
+                                                      self.grid.voxel_size_m))
+            free_range = np.where(returned, free_to,
+                                  np.where(no_return, max_range, np.float32(0)))
+        else:
+            free_range = np.where(hit, free_to, np.where(no_return, max_range, np.float32(0)))
         n_rays = int(np.count_nonzero(free_range))
 
         hit_flat = self._hit_voxels(cache, depth, hit, rotation, origin)
