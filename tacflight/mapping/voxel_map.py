@@ -23,9 +23,10 @@ How a frame is integrated
   free space only up to its range less ``depth_noise_margin_sigmas`` standard deviations of
   its noise, and is a hit only while that deviation is at most ``max_hit_noise_voxels``
   voxels. A stereo camera's noise grows with the square of the depth: without the margin,
-  the returns that noise carries past a surface clear the surface's voxel (a desk top seen
-  at a grazing angle from a few metres was cleared so, and the vehicle came down on it);
-  without the bound, far returns scatter phantom obstacles over open space and doorways.
+  the returns that noise carries past a surface clear the surface's voxel; without the
+  bound, far returns scatter phantom obstacles over open space and doorways (the office,
+  tactical, with a D435's noise: 18 % of the occupied voxels 85 s into the flight lay more
+  than a voxel from any solid, against 0.7 % with the model).
 * In one frame each voxel is updated at most once, and a hit wins over a miss (OctoMap's rule,
   so that grazing rays do not punch holes into surfaces).
 
