@@ -55,7 +55,7 @@ import numpy as np
 from scipy import ndimage
 
 from tacflight.exploration import GoalSelector, ViewCone
-from tacflight.exploration.goal_selection import first_in_sight
+from tacflight.exploration.goal_selection import first_in_sight, reachable_mask
 from tacflight.mapping import FREE, OCCUPIED, UNEXPLORED, VoxelMap
 from tacflight.mapping.cover import CoverField, CoverView
 from tacflight.mapping.grid import VoxelGrid
@@ -158,8 +158,15 @@ class GuidanceCounters:
     """Plans and goal selections started from the nearest traversable voxel, the vehicle's
     own joining none (out of the flight band by more than a voxel)."""
     landed_away: int = 0
-    """Returns home that found home unreachable and landed where the vehicle was (the
-    fail-safe of :meth:`Guidance.return_home`'s path; 0 on a mission that ends at home)."""
+    """Returns home that found home unreachable and landed away from it: at the nearest spot
+    with nothing under it (``landing_spot_moves``), or where the vehicle was (the fail-safe of
+    :meth:`Guidance.return_home`'s path; 0 on a mission that ends at home)."""
+    landing_spot_moves: int = 0
+    """Of those, the ones that first flew to the nearest reachable voxel whose column down to
+    the ground the map has seen free: under the vehicle lay an obstacle or unseen space."""
+    landings_unclear: int = 0
+    """Landings away from home started where the vehicle was although the map had not seen
+    its column free down to the ground (no reachable spot had one)."""
     mpc_solves: int = 0
     """MPC solutions."""
     mpc_infeasible: int = 0
@@ -308,6 +315,7 @@ class Guidance:
         self._hold_yaw = 0.0
         self._takeoff: dict[str, float] = {}
         self._land: dict[str, float] = {}
+        self._land_spot: np.ndarray | None = None  # where to land, home being unreachable
         self._settle_t0: float | None = None  # when the path home ended near home
         self._rest_t0: float | None = None  # since when the vehicle is at rest near home
         self._pending_phase: Phase | None = None
@@ -523,6 +531,7 @@ class Guidance:
     def _start_phase(self, phase: Phase, t: float, state: VehicleState) -> None:
         self.phase = phase
         self._settle_t0 = self._rest_t0 = None
+        self._land_spot = None
         self._resume = phase
         self._clear_path()
         self.goal_enu_m = None
@@ -726,7 +735,9 @@ class Guidance:
     def _replan_return(self, t: float, state: VehicleState, pos: np.ndarray) -> None:
         gp = self.params
         speed = float(np.linalg.norm(state.vel_enu_m_s))
-        dist = float(np.linalg.norm(pos - self.home_enu_m))
+        # Home, or, home being unreachable, the spot chosen to land at instead.
+        target = self.home_enu_m if self._land_spot is None else self._land_spot
+        dist = float(np.linalg.norm(pos - target))
         # Home reached: at rest within the tolerance, or at the end of the path home within
         # twice that (a vehicle that settles just outside must not circle for ever). At the
         # path's end the MPC is still bringing the vehicle to rest on the home point (its
@@ -754,13 +765,62 @@ class Guidance:
             return
         if self.path is not None and not self._path_blocked() and not self._path_done(t, pos):
             return
-        outcome = self._plan_to(self.home_enu_m, t, state, pos)
+        outcome = self._plan_to(target, t, state, pos)
+        if outcome == "unreachable" and self._land_spot is None:
+            # Home cannot be reached: land away from it, where nothing lies under the vehicle
+            # (the office with a noisy camera: it found home walled off over a desk, came
+            # down on the desk). The ground under a spot is known from the take-off.
+            self.counters.landed_away += 1
+            spot = self._landing_spot(pos)
+            if spot is not None:
+                self._land_spot = spot
+                self.counters.landing_spot_moves += 1
+                outcome = self._plan_to(spot, t, state, pos)
+                if outcome in ("ok", "kept"):
+                    return
+        elif outcome == "unreachable":
+            self.counters.landings_unclear += 1  # the spot too became unreachable
         if outcome == "unreachable" or (outcome == "here" and speed < 0.3):
-            # Home cannot be reached (or we are in its voxel): land where we are.
-            if outcome == "unreachable":
-                self.counters.landed_away += 1
+            # Home (or the spot) cannot be reached, or we are in its voxel: land here.
             self.phase = Phase.LAND
             self._clear_path()
+
+    def _landing_spot(self, pos: np.ndarray) -> np.ndarray | None:
+        """Where to land, home being unreachable: None to land where the vehicle is (at
+        ``pos``), when the map has seen the column under it free down to the ground (the
+        voxels above the ground's own, from the take-off's start height), or when the ground
+        is not known (a flight resumed in the air) or no spot is reachable (counted,
+        ``landings_unclear``); otherwise the centre of the nearest voxel the planner can reach
+        from the vehicle whose column is so, and every column within the vehicle's radius of
+        it."""
+        z0 = self._takeoff.get("z0")
+        if z0 is None:
+            return None
+        grid = self.map.grid
+        zc = grid.centers()[2]
+        k_lo = int(np.searchsorted(zc, z0 + grid.voxel_size_m, side="right"))
+        clear = np.zeros(self.map.shape, dtype=bool)
+        if k_lo < self.map.shape[2]:
+            free = self.map.state[:, :, k_lo:] == FREE
+            clear[:, :, k_lo:] = np.cumprod(free, axis=2, dtype=np.uint8).astype(bool)
+        # The whole footprint clear: every column within the vehicle's radius (and half a
+        # voxel) of the spot's (the rotors of a vehicle beside a desk overhang it).
+        h = grid.voxel_size_m
+        n = math.ceil(self.config.planning.vehicle_radius_m / h + 0.5)
+        o = np.arange(-n, n + 1)
+        disc = np.hypot(o[:, None], o[None, :]) * h <= self.config.planning.vehicle_radius_m \
+            + 0.5 * h + 1e-9
+        clear = ndimage.binary_erosion(clear, structure=disc[:, :, None])
+        here = grid.index_of(np.asarray(pos, dtype=float).reshape(1, 3))[0]
+        if grid.in_bounds(here.reshape(1, 3))[0] and clear[tuple(here)]:
+            return None
+        start = grid.index_of(self._plan_start(pos).reshape(1, 3))[0]
+        spots = reachable_mask(self.planner.graph.traversable_grid(), start) & clear
+        if not spots.any():
+            self.counters.landings_unclear += 1
+            return None
+        centres = grid.center_of(np.argwhere(spots))
+        return centres[int(np.argmin(np.linalg.norm(centres - pos, axis=1)))].copy()
 
     def _plan_to(self, goal: np.ndarray | None, t: float, state: VehicleState,
                  pos: np.ndarray) -> str:

@@ -618,6 +618,53 @@ def test_home_unreachable_lands_where_the_vehicle_is_and_counts_it(
     g.step(t + 1.0, _state(t + 1.0, away))
     assert g.phase is Phase.LAND and g.counters.landed_away == 1
     assert g.path is None
+    # Nothing under it is mapped, and no spot is seen clear: it lands here all the same.
+    assert g.counters.landings_unclear == 1 and g.counters.landing_spot_moves == 0
+
+
+@pytest.mark.parametrize("desk", [True, False], ids=["over-a-desk", "over-the-floor"])
+def test_home_unreachable_lands_at_the_nearest_spot_with_nothing_under_it(
+        monkeypatch: pytest.MonkeyPatch, desk: bool) -> None:
+    # The room seen free; home walled off (the planner says so of home only). Over a desk
+    # (x 3.4-4.6, y 2.0-3.2, up to 0.8 m) the vehicle flies to the nearest voxel whose
+    # column down to the ground is seen free and lands there; over the floor it lands at once.
+    away = np.array([4.0, 2.6, 1.2])
+    g = _guidance(goal_source=_FixedGoals([away]))
+    _see_free(g, x_max=math.inf)
+    lo, hi = g.map.grid.index_of(np.array([[3.41, 2.01, 0.01], [4.59, 3.19, 0.79]]))
+    desk_ijk = np.argwhere(np.ones(hi - lo + 1, dtype=bool)) + lo
+    if desk:
+        g.map.set_state(desk_ijk, OCCUPIED)
+    t = _fly_to_explore(g)
+    real_plan = g.planner.plan
+
+    def plan(start, goal, **kw):
+        if np.allclose(goal, HOME):
+            raise GoalUnreachable("test: home walled off")
+        return real_plan(start, goal, **kw)
+
+    monkeypatch.setattr(g.planner, "plan", plan)
+    g.return_home()
+    pos, vel, floor = away.copy(), np.zeros(3), 0.1
+    while g.phase is not Phase.DONE and t < 120.0:
+        sp = g.step(t, _state(t, pos, vel))
+        pos = np.asarray(sp.position_enu_m, dtype=float).copy()
+        vel = np.asarray(sp.vel_enu_m_s, dtype=float).copy()
+        if pos[2] <= floor:
+            pos[2], vel[2] = floor, 0.0
+        t += 0.02
+    assert g.phase is Phase.DONE and pos[2] == pytest.approx(floor)
+    assert g.counters.landed_away == 1 and g.counters.landings_unclear == 0
+    on_desk = bool(np.all((pos[:2] > [3.4 - 0.25, 2.0 - 0.25]) & (pos[:2] < [4.6 + 0.25,
+                                                                           3.2 + 0.25])))
+    if desk:
+        # Off the desk (with the vehicle's radius), at the desk's nearest free column.
+        assert g.counters.landing_spot_moves == 1
+        assert not on_desk, pos
+        assert np.linalg.norm(pos[:2] - away[:2]) < 1.2
+    else:
+        assert g.counters.landing_spot_moves == 0
+        assert np.linalg.norm(pos[:2] - away[:2]) < 0.1
 
 
 def test_resume_from_hold_replans_from_the_measured_state() -> None:
