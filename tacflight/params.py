@@ -165,10 +165,12 @@ class MapParams:
     depth_noise_margin_sigmas: float = 3.0
     """How many σ of depth noise short of its range a return stops clearing free space (with
     ``depth_noise_std_m``). >= 0. Default 3."""
-    max_hit_noise_voxels: float = 0.5
+    max_hit_noise_voxels: float = 0.25
     """A return whose depth noise σ exceeds this many voxels is no hit (with
-    ``depth_noise_std_m``; it still clears free space). > 0. Default 0.5: with the D435's
-    0.01 m at 1 m and 0.2 m voxels, hits up to 3.2 m."""
+    ``depth_noise_std_m``; it still clears free space). > 0. Default 0.25 (2 σ within half a
+    voxel): with 0.2 m voxels, hits up to 3.2 m at 0.005 m at 1 m, 2.2 m at 0.01. (At 0.5 the
+    office's tactical mission at 0.005 ended at 0.78 of the observable voxels, walls thickened
+    by a voxel closing its doors; at 0.25 it covered 0.991 and landed at the start.)"""
 
     def __post_init__(self) -> None:
         check_positive("map.voxel_size_m", self.voxel_size_m)

@@ -129,29 +129,29 @@ def _axis_states(m: VoxelMap, xs) -> list[int]:
 
 
 def test_a_noise_model_stops_clearing_short_of_a_return_and_drops_uncertain_hits() -> None:
-    # σ(d) = 0.01 d²; on the optical axis range = depth. A wall at depth 3.0 (plane x = 4.1):
-    # σ = 0.09 m, within half a voxel, so it is a hit (layer 4.0-4.2); free space ends
-    # 3 σ = 0.27 m short, at range 2.73 m, x = 3.83: the layer centred at 3.9 is not cleared,
-    # the one at 3.7 is. Without the model both are free.
+    # σ(d) = 0.01 d²; on the optical axis range = depth. A wall at depth 2.1 (plane x = 3.2):
+    # σ = 0.0441 m, within a quarter voxel, so it is a hit (layer 3.2-3.4); free space ends
+    # 3 σ = 0.132 m short, at range 1.968 m, x = 3.068: the layer centred at 3.1 is not
+    # cleared, the one at 2.9 is. Without the model both are free.
     noisy = MapParams(bounds_min_m=(0, 0, 0), bounds_max_m=(10, 6, 3), depth_noise_std_m=0.01)
     pose = Pose.from_yaw([1.1, 3.1, 1.5], 0.0)
     m = VoxelMap(noisy)
-    m.integrate(wall_frame(3.0), pose)
-    assert _axis_states(m, [3.7, 3.9, 4.1]) == [FREE, UNEXPLORED, OCCUPIED]
+    m.integrate(wall_frame(2.1), pose)
+    assert _axis_states(m, [2.9, 3.1, 3.3]) == [FREE, UNEXPLORED, OCCUPIED]
     exact = make_map()
-    exact.integrate(wall_frame(3.0), pose)
-    assert _axis_states(exact, [3.7, 3.9, 4.1]) == [FREE, FREE, OCCUPIED]
-    # At depth 4.0 σ = 0.16 m, over half a voxel: no hit anywhere; free space up to range
-    # 4.0 - 0.48 = 3.52 m (x = 4.62): the layer centred at 4.5 is free, the one at 4.7 not.
+    exact.integrate(wall_frame(2.1), pose)
+    assert _axis_states(exact, [2.9, 3.1, 3.3]) == [FREE, FREE, OCCUPIED]
+    # At depth 3.0 σ = 0.09 m, over a quarter voxel: no hit anywhere; free space up to range
+    # 3.0 - 0.27 = 2.73 m (x = 3.83): the layer centred at 3.7 is free, the one at 3.9 not.
     m = VoxelMap(noisy)
-    update = m.integrate(wall_frame(4.0), pose)
+    update = m.integrate(wall_frame(3.0), pose)
     assert update.n_hits == 0 and not m.occupied.any()
-    assert _axis_states(m, [4.5, 4.7, 5.1]) == [FREE, UNEXPLORED, UNEXPLORED]
+    assert _axis_states(m, [3.7, 3.9, 4.1]) == [FREE, UNEXPLORED, UNEXPLORED]
     # With a margin of 0 and a bound of 1 voxel the same frame is a hit, cleared up to it.
     loose = dataclasses.replace(noisy, depth_noise_margin_sigmas=0.0, max_hit_noise_voxels=1.0)
     m = VoxelMap(loose)
-    m.integrate(wall_frame(4.0), pose)
-    assert _axis_states(m, [4.7, 4.9, 5.1]) == [FREE, FREE, OCCUPIED]
+    m.integrate(wall_frame(3.0), pose)
+    assert _axis_states(m, [3.7, 3.9, 4.1]) == [FREE, FREE, OCCUPIED]
 
 
 def test_with_the_noise_model_returns_past_a_surface_do_not_erase_it() -> None:

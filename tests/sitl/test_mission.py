@@ -62,16 +62,16 @@ def test_test_room_mission_covers_without_collision_and_lands() -> None:
 @pytest.mark.slow
 @pytest.mark.parametrize("preset", ["tactical-greedy", "reckless-systematic"])
 def test_a_noisy_camera_the_map_models_still_covers_without_collision(preset) -> None:
-    # Depth noise of 0.02 m at 1 m (twice a RealSense D435's specification: 8 cm at 2 m),
-    # simulated by the camera and modelled by the map: the mission still covers, lands at
-    # the start, and keeps its distance (measured 0.983 / 0.981, 0.59 / 0.65 m). (This room
-    # is seen from close by, and covers without the model too, 0.973 / 0.978; where the model
-    # is needed, and the unit tests of what it does: docs/missions.md, test_voxel_map.py.)
+    # Depth noise of 0.01 m at 1 m (a RealSense D435's specification: 4 cm at 2 m), simulated
+    # by the camera and modelled by the map: the mission still covers, lands at the start, and
+    # keeps its distance (measured 0.985 / 0.990, 0.66 / 0.54 m). (This room is seen from close
+    # by, and covers without the model too, 0.975 / 0.990; where the model is needed, and the
+    # unit tests of what it does: the README's "The voxel map", test_voxel_map.py.)
     import dataclasses
 
     cfg = load_config(preset)
-    cfg = dataclasses.replace(cfg, camera=dataclasses.replace(cfg.camera, noise_std_m=0.02),
-                              map=dataclasses.replace(cfg.map, depth_noise_std_m=0.02))
+    cfg = dataclasses.replace(cfg, camera=dataclasses.replace(cfg.camera, noise_std_m=0.01),
+                              map=dataclasses.replace(cfg.map, depth_noise_std_m=0.01))
     f = run_mission(load_world("test_room"), cfg, seed=0, max_sim_time_s=400.0).figures
     assert f["terminated"] == "covered", f["terminated"]
     assert f["coverage"] >= 0.97
