@@ -165,8 +165,9 @@ class GuidanceCounters:
     """Of those, the ones that first flew to the nearest reachable voxel whose column down to
     the ground the map has seen free: under the vehicle lay an obstacle or unseen space."""
     landings_unclear: int = 0
-    """Landings away from home started where the vehicle was although the map had not seen
-    its column free down to the ground (no reachable spot had one)."""
+    """Landings away from home started where the vehicle was without the map having seen its
+    column free down to the ground: no reachable spot had one, or the spot chosen became
+    unreachable on the way."""
     mpc_solves: int = 0
     """MPC solutions."""
     mpc_infeasible: int = 0
@@ -786,13 +787,13 @@ class Guidance:
             self._clear_path()
 
     def _landing_spot(self, pos: np.ndarray) -> np.ndarray | None:
-        """Where to land, home being unreachable: None to land where the vehicle is (at
-        ``pos``), when the map has seen the column under it free down to the ground (the
-        voxels above the ground's own, from the take-off's start height), or when the ground
-        is not known (a flight resumed in the air) or no spot is reachable (counted,
-        ``landings_unclear``); otherwise the centre of the nearest voxel the planner can reach
-        from the vehicle whose column is so, and every column within the vehicle's radius of
-        it."""
+        """Where to land, home being unreachable: the centre of the nearest voxel the planner
+        can reach from the vehicle (at ``pos``) whose column the map has seen free down to the
+        ground (the voxels above the ground's own, from the take-off's start height), and every
+        column within the vehicle's radius and half a voxel of it. None, to land where the
+        vehicle is: when its own footprint is so; when the ground is not known (a flight
+        resumed in the air); or when no reachable voxel is so (counted,
+        ``landings_unclear``)."""
         z0 = self._takeoff.get("z0")
         if z0 is None:
             return None
