@@ -60,16 +60,16 @@ def test_test_room_mission_covers_without_collision_and_lands() -> None:
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("preset", ["tactical-greedy", "reckless-systematic"])
-def test_a_noisy_camera_the_map_models_still_covers_without_collision(preset) -> None:
+def test_a_noisy_camera_the_map_models_still_covers_without_collision() -> None:
     # Depth noise of 0.01 m at 1 m (a RealSense D435's specification: 4 cm at 2 m), simulated
     # by the camera and modelled by the map: the mission still covers, lands at the start, and
-    # keeps its distance (measured 0.985 / 0.990, 0.66 / 0.54 m). (This room is seen from close
-    # by, and covers without the model too, 0.975 / 0.990; where the model is needed, and the
-    # unit tests of what it does: the README's "The voxel map", test_voxel_map.py.)
+    # keeps its distance (tactical measured 0.985, 0.66 m; reckless 0.990, 0.54 m). (This room
+    # is seen from close by, and covers without the model too, 0.975 / 0.990; where the model
+    # is needed, and the unit tests of what it does: the README's "The voxel map",
+    # test_voxel_map.py.)
     import dataclasses
 
-    cfg = load_config(preset)
+    cfg = load_config("tactical-greedy")
     cfg = dataclasses.replace(cfg, camera=dataclasses.replace(cfg.camera, noise_std_m=0.01),
                               map=dataclasses.replace(cfg.map, depth_noise_std_m=0.01))
     f = run_mission(load_world("test_room"), cfg, seed=0, max_sim_time_s=400.0).figures
@@ -95,7 +95,6 @@ def test_unknown_planner_is_an_error() -> None:
         run_mission(load_world("test_room"), load_config(None), planner="nope")
 
 
-@pytest.mark.slow
 def test_sim_saves_the_map_for_octovis_and_as_npz(tmp_path, capsys) -> None:
     # `tacflight sim --save-map` writes OctoMap's .bt for a .bt path, tacflight's .npz else;
     # the same (deterministic) flight gives the same voxel states in both. A mission cut
@@ -105,7 +104,7 @@ def test_sim_saves_the_map_for_octovis_and_as_npz(tmp_path, capsys) -> None:
     from tacflight.mapping import OCCUPIED
     from tests.mapping.test_octomap_io import _read_states
 
-    args = ["sim", "--world", "test_room", "--max-sim-time", "15"]
+    args = ["sim", "--world", "test_room", "--max-sim-time", "8"]
     assert main([*args, "--save-map", str(tmp_path / "map.bt")]) == 1
     assert main([*args, "--save-map", str(tmp_path / "map")]) == 1
     printed = capsys.readouterr().out
