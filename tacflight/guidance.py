@@ -37,7 +37,7 @@ baseline :class:`~tacflight.exploration.frontier.FrontierSelector`.
 
 :func:`save_map` / :func:`load_map` keep a map in tacflight's own ``.npz`` format;
 :func:`save_map` also writes OctoMap's ``.bt``, for ``octovis``
-(:mod:`tacflight.mapping.octomap_io`).
+(:mod:`tacflight.mapping.octomap_bt`).
 """
 
 from __future__ import annotations
@@ -59,7 +59,7 @@ from tacflight.exploration.goal_selection import first_in_sight, reachable_mask
 from tacflight.mapping import FREE, OCCUPIED, UNEXPLORED, VoxelMap
 from tacflight.mapping.cover import CoverField, CoverView
 from tacflight.mapping.grid import VoxelGrid
-from tacflight.mapping.octomap_io import write_bt
+from tacflight.mapping.octomap_bt import encode_bt
 from tacflight.messages import DepthFrame, Pose, Setpoint, VehicleState, quat_from_euler
 from tacflight.params import Config, MapParams
 from tacflight.planning import GoalUnreachable, LpaStarPlanner, PlanTimeout, StartOccupied
@@ -1642,17 +1642,19 @@ def _kinematic_setpoint(t: float, position: np.ndarray, velocity: np.ndarray, ya
 
 def save_map(voxel_map: VoxelMap, path: str | Path) -> Path:
     """Save a map. A path ending in ``.bt``: an OctoMap binary tree of the voxel states, for
-    ``octovis`` (:func:`~tacflight.mapping.octomap_io.write_bt`; states only, and
+    ``octovis`` (:func:`~tacflight.mapping.octomap_bt.encode_bt`; states only, and
     :func:`load_map` does not read it). Any other: ``.npz`` (the suffix made so), with
     ``format_version``, ``state`` (nx, ny, nz) uint8, ``log_odds`` (nx, ny, nz) float32,
     ``origin_m`` (3,), ``voxel_size_m``, ``bounds_min_m``, ``bounds_max_m`` and the log-odds
     parameters. Returns the path written."""
     path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
     if path.suffix == ".bt":
-        return write_bt(voxel_map, path)
+        path.write_bytes(encode_bt(voxel_map.state, voxel_map.grid.origin,
+                                   voxel_map.voxel_size_m))
+        return path
     if path.suffix != ".npz":
         path = path.with_suffix(".npz")
-    path.parent.mkdir(parents=True, exist_ok=True)
     p = voxel_map.params
     np.savez_compressed(
         path,

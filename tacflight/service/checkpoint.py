@@ -70,7 +70,7 @@ def checkpoint_path(directory: str | Path, vehicle_id: str) -> Path:
 
 def map_file_path(directory: str | Path, vehicle_id: str) -> Path:
     """Where the daemon saves the map of ``vehicle_id``'s last mission in ``directory``, as an
-    OctoMap tree for ``octovis`` (:mod:`tacflight.mapping.octomap_io`)."""
+    OctoMap tree for ``octovis`` (:mod:`tacflight.mapping.octomap_bt`)."""
     return Path(directory) / f"{vehicle_id}.bt"
 
 

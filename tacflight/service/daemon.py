@@ -58,7 +58,7 @@ import numpy as np
 
 from tacflight.guidance import TOP_STAGES, Braking, Guidance, Phase
 from tacflight.mapping import OCCUPIED
-from tacflight.mapping.octomap_io import encode_bt
+from tacflight.mapping.octomap_bt import encode_bt
 from tacflight.messages import Pose, Setpoint, VehicleState, quat_multiply, quat_to_matrix
 from tacflight.service.checkpoint import (
     MissionCheckpoint,

@@ -36,8 +36,9 @@ from typing import Any, TextIO
 
 import numpy as np
 
-from tacflight.mapping.octomap_io import encode_bt
+from tacflight.mapping.octomap_bt import encode_bt
 from tacflight.mapping.voxel_map import FREE, OCCUPIED, UNEXPLORED
+from tacflight.service.checkpoint import write_atomic
 from tacflight.service.zenoh_io import (
     ALIVE_TOPIC,
     COMMANDS,
@@ -490,9 +491,9 @@ def write_snapshot(view: GroundView, path: str | Path, *, vehicle_id: str | None
 
 def write_map_bt(view: GroundView, path: str | Path, *, vehicle_id: str | None = None) -> Path:
     """Write the map received from ``vehicle_id`` (None: from the only vehicle that sent one)
-    as an OctoMap ``.bt`` tree (:mod:`tacflight.mapping.octomap_io`; the suffix is made
-    ``.bt``). Returns the path. ``ValueError`` naming what is missing: no telemetry or no map
-    from that vehicle, or maps from several vehicles and none chosen."""
+    as an OctoMap ``.bt`` tree (:mod:`tacflight.mapping.octomap_bt`; the suffix is made
+    ``.bt``), atomically. Returns the path. ``ValueError`` naming what is missing: no
+    telemetry or no map from that vehicle, or maps from several vehicles and none chosen."""
     with view.lock:
         if vehicle_id is not None:
             v = view.vehicles.get(vehicle_id)
@@ -510,11 +511,8 @@ def write_map_bt(view: GroundView, path: str | Path, *, vehicle_id: str | None =
             (m,) = maps.values()
         state, origin, voxel = m.grid_state.copy(), m.origin_m, m.voxel_size_m
     out = Path(path)
-    if out.suffix != ".bt":
-        out = out.with_suffix(".bt")
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_bytes(encode_bt(state, origin, voxel))
-    return out
+    return write_atomic(out if out.suffix == ".bt" else out.with_suffix(".bt"),
+                        encode_bt(state, origin, voxel))
 
 
 def _points_xy(points: Any) -> np.ndarray:

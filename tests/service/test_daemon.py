@@ -321,7 +321,7 @@ def test_demo_flies_the_test_room_to_landing_and_the_ground_sees_it(tmp_path):
     assert view.map is not None
     assert np.count_nonzero(view.map.state) >= 0.9 * result.topics["coverage"]["explored_voxels"]
     # On landing the daemon saved the map for octovis: OctoMap reads it, the checkpoint's map.
-    from tests.mapping.test_octomap_io import _read_states
+    from tests.mapping.test_octomap_bt import _read_states
 
     assert f["map_file"] == str(result.workdir / "state" / "demo.bt")
     ckpt = load_checkpoint(checkpoint_path(result.workdir / "state", "demo"))

@@ -332,7 +332,7 @@ def test_cli_once_prints_the_view_and_writes_a_snapshot(live, tmp_path):
 
 def test_cli_saves_the_received_map_for_octovis(live, tmp_path):
     # --save-map writes the map as it arrived (room_state) as an OctoMap tree.
-    from tests.mapping.test_octomap_io import _read_states
+    from tests.mapping.test_octomap_bt import _read_states
 
     port = free_port()
     live("uav7", port, 2.0)
@@ -344,7 +344,7 @@ def test_cli_saves_the_received_map_for_octovis(live, tmp_path):
 
 
 def test_saving_the_map_names_what_is_missing(tmp_path):
-    from tests.mapping.test_octomap_io import _read_states
+    from tests.mapping.test_octomap_bt import _read_states
 
     view = gs.GroundView()
     with pytest.raises(ValueError, match="no map received yet"):

@@ -101,7 +101,7 @@ def test_sim_saves_the_map_for_octovis_and_as_npz(tmp_path, capsys) -> None:
     from tacflight.cli import main
     from tacflight.guidance import load_map
     from tacflight.mapping import OCCUPIED
-    from tests.mapping.test_octomap_io import _read_states
+    from tests.mapping.test_octomap_bt import _read_states
 
     args = ["sim", "--world", "test_room", "--max-sim-time", "8"]
     assert main([*args, "--save-map", str(tmp_path / "map.bt")]) == 1

@@ -7,7 +7,7 @@ import octomap
 import pytest
 
 from tacflight.mapping import FREE, OCCUPIED, UNEXPLORED, VoxelMap
-from tacflight.mapping.octomap_io import FILE_HEADER, encode_bt, write_bt
+from tacflight.mapping.octomap_bt import FILE_HEADER, encode_bt
 from tacflight.params import MapParams
 
 H = 0.2
@@ -131,12 +131,14 @@ def test_bad_input_is_named() -> None:
         encode_bt(far, (7000.0, 0.0, 0.0), H)  # 35,000 voxels from 0
 
 
-def test_write_bt_saves_a_voxel_map(tmp_path) -> None:
+def test_save_map_writes_a_voxel_map_as_bt(tmp_path) -> None:
+    from tacflight.guidance import save_map
+
     m = VoxelMap(MapParams(voxel_size_m=H, bounds_min_m=(0.0, 0.0, 0.0),
                            bounds_max_m=(2.0, 1.6, 1.0)))
     ijk = np.array([[1, 2, 3], [4, 5, 1], [9, 7, 4]])
     m.set_state(ijk, OCCUPIED)
     m.set_state(np.array([[0, 0, 0], [2, 2, 2]]), FREE)
-    written = write_bt(m, tmp_path / "out" / "map")
+    written = save_map(m, tmp_path / "out" / "map.bt")
     assert written == tmp_path / "out" / "map.bt"
     np.testing.assert_array_equal(_read_states(written, m.grid.origin, m.state.shape), m.state)

@@ -1,8 +1,9 @@
 """The map as an OctoMap binary tree (``.bt``), the file ``octovis`` and ``octomap_server`` load.
 
 :func:`encode_bt` turns the voxel states (unexplored, free, occupied) into the bytes OctoMap's
-``OcTree::writeBinary`` writes for the same voxels; :func:`write_bt` saves a map so. Written
-here, on numpy alone: the onboard computer needs no OctoMap library to save its map.
+``OcTree::writeBinary`` writes for the same voxels, on numpy alone: the onboard computer needs
+no OctoMap library to save its map. Writing them is the callers' (``guidance.save_map``, the
+daemon, the ground station): the mapping does no I/O.
 
 The format (OctoMap's ``OccupancyOcTreeBase::writeBinaryNode``, checked against the library's
 own reader and writer in ``tests/mapping/test_octomap_io.py``):
@@ -34,11 +35,9 @@ vehicle boots at such an offset).
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import numpy as np
 
-from tacflight.mapping.voxel_map import FREE, OCCUPIED, VoxelMap
+from tacflight.mapping.voxel_map import FREE, OCCUPIED
 
 TREE_DEPTH = 16
 """OctoMap's levels below the root."""
@@ -127,18 +126,6 @@ def encode_bt(state: np.ndarray, origin_m: np.ndarray | tuple[float, float, floa
     padded = np.concatenate(inner_code) << (3 * (TREE_DEPTH - depths))
     words = np.concatenate(inner_word)[np.lexsort((depths, padded))]
     return _header(n_nodes, h) + words.astype("<u2").tobytes()
-
-
-def write_bt(voxel_map: VoxelMap, path: str | Path) -> Path:
-    """Save ``voxel_map`` as an OctoMap ``.bt`` file at ``path`` (the suffix is made ``.bt``);
-    returns the path written (:func:`encode_bt`)."""
-    path = Path(path)
-    if path.suffix != ".bt":
-        path = path.with_suffix(".bt")
-    data = encode_bt(voxel_map.state, voxel_map.grid.origin, voxel_map.voxel_size_m)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_bytes(data)
-    return path
 
 
 def _morton(keys: np.ndarray) -> np.ndarray:
