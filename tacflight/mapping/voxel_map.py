@@ -247,8 +247,8 @@ class VoxelMap:
             ranges = depth * cache.range_scale
             hit = (depth > 0) & (ranges >= np.float32(camera.min_range_m)) & (ranges <= max_range)
             no_return = np.isnan(depth) | (ranges > max_range)
-        # Free range per pixel: up to the hit, or up to max range when there is no return.
-        free_to = ranges
+        # Free range per pixel: up to the return, or up to max range when there is none.
+        returned, free_to = hit, ranges
         noise = self.params.depth_noise_std_m
         if noise > 0.0:
             # The camera's noise model: a return clears only up to n sigma short of its range,
@@ -258,13 +258,9 @@ class VoxelMap:
                 free_to = np.maximum(
                     ranges - np.float32(self.params.depth_noise_margin_sigmas) * sigma,
                     np.float32(0))
-                returned = hit
                 hit = returned & (sigma <= np.float32(self.params.max_hit_noise_voxels *
                                                       self.grid.voxel_size_m))
-            free_range = np.where(returned, free_to,
-                                  np.where(no_return, max_range, np.float32(0)))
-        else:
-            free_range = np.where(hit, free_to, np.where(no_return, max_range, np.float32(0)))
+        free_range = np.where(returned, free_to, np.where(no_return, max_range, np.float32(0)))
         n_rays = int(np.count_nonzero(free_range))
 
         hit_flat = self._hit_voxels(cache, depth, hit, rotation, origin)
