@@ -78,8 +78,10 @@ class ServiceParams:
     """Height of the home point above the take-off spot [m]: take-off climbs to it, the
     mission returns to it and lands below it. > 0. Default 1.2."""
     auto_start: bool = True
-    """Start the mission as soon as the vehicle is healthy (true), or wait for a ``start``
-    command from the ground station (false). Default true."""
+    """Start the first mission as soon as the vehicle is healthy (true), or wait for a
+    ``start`` command from the ground station (false); either way a failed arming is tried
+    again until the mission flies, and the missions after it wait for ``start``. Default
+    true."""
     exit_when_done: bool = False
     """Exit (status 0) once the mission has landed, instead of waiting for the next
     ``start``. Default false."""

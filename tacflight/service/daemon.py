@@ -365,24 +365,30 @@ class FlightDaemon:
         link = self._link
         while not (link.connected and link.autopilot):
             await asyncio.sleep(0.05)
+        # A mission is asked for by auto_start (the first one: not after a resumed one) or
+        # by a start command, and stays asked for until one has flown: an arming that fails
+        # (refused, or its COMMAND_ACK lost on a lossy link) is tried again after 5 s
+        # without another start command.
+        wanted = self.sp.auto_start
         if self.sp.resume and await self._try_resume():
+            wanted = False
             await self._fly_until_landed()
             await self._write_map_file()
             self.done.set()
             if self.sp.exit_when_done:
                 self._stop.set()
                 return
-        auto = self.sp.auto_start
         while True:
             await self._wait_healthy()
-            if not auto:
+            if not wanted:
                 self._set_phase(MissionPhase.READY, "waiting for a start command")
                 while "start" not in self._drain_commands():
                     await asyncio.sleep(0.1)
-            auto = False  # after a mission, the next one waits for "start"
+                wanted = True
             if not await self._arm_and_take_off():
                 await self.sleep(5.0)
                 continue
+            wanted = False  # after a mission, the next one waits for "start"
             await self._fly_until_landed()
             await self._write_map_file()
             self.done.set()
