@@ -364,30 +364,10 @@ class VoxelMap:
         """
         if not hit.any():
             return _EMPTY
-        grid = self.grid
-        inv_h = 1.0 / grid.voxel_size_m
-        # All pixels at once, in voxel units and float32 (exact to ~1e-5 voxel over a thousand
-        # voxels): cells = floor(R d t / h + start), with t the depth plus the hit offset.
         with np.errstate(invalid="ignore"):
-            t = depth + cache.offset_per_depth
-            # Row by row rather than one 3x3 @ 3xN product: BLAS would start threads for it,
-            # which costs more than it saves on a loaded 2-core companion computer.
-            m = (rotation * inv_h).astype(np.float32)
-            cells = np.empty_like(cache.rays_t)
-            for a in range(3):
-                row = cells[a]
-                np.multiply(cache.rays_t[1], m[a, 1], out=row)
-                row += cache.rays_t[2] * m[a, 2]
-                row += m[a, 0]
-                row *= t
-            cells += ((origin - grid.origin) * inv_h).astype(np.float32)[:, None]
-            np.floor(cells, out=cells)
-            ok = hit & np.all(cells >= 0, axis=0)
-            ok &= np.all(cells < np.asarray(grid.shape, dtype=np.float32)[:, None], axis=0)
-            # Integer cells of every pixel (garbage where not ok), then keep the ok ones: a
-            # boolean compress of one row is much cheaper than gathering columns of three.
-            i, j, k = cells.astype(np.int32)
-        flat = ((i * grid.shape[1] + j) * grid.shape[2] + k)[ok]
+            flat, inside = self._end_cells(cache.rays_t, depth + cache.offset_per_depth,
+                                           rotation, origin)
+        flat = flat[hit & inside]
         if flat.size == 0:
             return _EMPTY
         # Unique and sorted, through the scratch marks (cheaper than sorting), scanning only
@@ -399,6 +379,38 @@ class VoxelMap:
         span[unique] = False
         unique += lo
         return unique
+
+    def _end_cells(self, rays_t: np.ndarray, t: np.ndarray, rotation: np.ndarray,
+                   origin: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Flat indices of the voxels at depth ``t`` (n,) along the rays ``rays_t`` (3, n)
+        (camera axes, x = 1), and whether each lies inside V (the index is garbage where
+        not)."""
+        grid = self.grid
+        inv_h = 1.0 / grid.voxel_size_m
+        # All pixels at once, in voxel units and float32 (exact to ~1e-5 voxel over a thousand
+        # voxels): cells = floor(R d t / h + start).
+        # Row by row rather than one 3x3 @ 3xN product: BLAS would start threads for it,
+        # which costs more than it saves on a loaded 2-core companion computer.
+        m = (rotation * inv_h).astype(np.float32)
+        cells = np.empty_like(rays_t)
+        for a in range(3):
+            row = cells[a]
+            np.multiply(rays_t[1], m[a, 1], out=row)
+            row += rays_t[2] * m[a, 2]
+            row += m[a, 0]
+            row *= t
+        cells += ((origin - grid.origin) * inv_h).astype(np.float32)[:, None]
+        np.floor(cells, out=cells)
+        # Row by row: a reduction across the rows of a (3, n) array is several times slower.
+        inside = cells[0] >= 0
+        for a in range(3):
+            if a:
+                inside &= cells[a] >= 0
+            inside &= cells[a] < np.float32(grid.shape[a])
+        # Integer cells of every pixel (garbage where not inside); the caller keeps the ones
+        # it wants: a boolean compress of one row is much cheaper than gathering columns.
+        i, j, k = cells.astype(np.int32)
+        return (i * grid.shape[1] + j) * grid.shape[2] + k, inside
 
     def _free_voxels(
         self,
