@@ -171,6 +171,19 @@ class MapParams:
     voxel): with 0.2 m voxels, hits up to 3.2 m at 0.005 m at 1 m, 2.2 m at 0.01. (At 0.5 the
     office's tactical mission at 0.005 ended at 0.78 of the observable voxels, walls thickened
     by a voxel closing its doors; at 0.25 it covered 0.991 and landed at the start.)"""
+    far_hit_noise_voxels: float = 0.0
+    """Returns whose σ lies between ``max_hit_noise_voxels`` and this many voxels are *far
+    returns* (with ``depth_noise_std_m``): no hit one by one, but a voxel in which
+    ``far_hit_returns`` of them have fallen since it was last missed is a hit when no voxel
+    next to it along their rays holds more (the module docstring of
+    :mod:`tacflight.mapping.voxel_map`). 0 (default): none, far returns only clear free
+    space. Else > ``max_hit_noise_voxels``. ``config/camera/d435-noise.toml`` sets 0.75
+    (returns up to 3.9 m at 0.01 m at 1 m): the six paper-size missions at that noise took
+    10 % less time than without, covered as much and landed at the start (README, "The
+    voxel map")."""
+    far_hit_returns: int = 4
+    """Far returns a voxel must gather, with no miss between, to be a hit (with
+    ``far_hit_noise_voxels``). >= 1. Default 4."""
 
     def __post_init__(self) -> None:
         check_positive("map.voxel_size_m", self.voxel_size_m)
@@ -194,6 +207,12 @@ class MapParams:
         check_nonnegative("map.depth_noise_std_m", self.depth_noise_std_m)
         check_nonnegative("map.depth_noise_margin_sigmas", self.depth_noise_margin_sigmas)
         check_positive("map.max_hit_noise_voxels", self.max_hit_noise_voxels)
+        check_nonnegative("map.far_hit_noise_voxels", self.far_hit_noise_voxels)
+        if 0.0 < self.far_hit_noise_voxels <= self.max_hit_noise_voxels:
+            _fail("map.far_hit_noise_voxels",
+                  f"must be 0 (none) or exceed map.max_hit_noise_voxels "
+                  f"({self.max_hit_noise_voxels}), got {self.far_hit_noise_voxels}")
+        _check_int("map.far_hit_returns", self.far_hit_returns, 1, 65535)
 
     def with_bounds(
         self, bounds_min_m: tuple[float, float, float], bounds_max_m: tuple[float, float, float]

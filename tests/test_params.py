@@ -59,6 +59,10 @@ def test_loads_values_and_converts_ints_to_floats(tmp_path: Path) -> None:
         ("[map]\ndepth_noise_std_m = -0.01\n", "map.depth_noise_std_m"),
         ("[map]\ndepth_noise_margin_sigmas = -1\n", "map.depth_noise_margin_sigmas"),
         ("[map]\nmax_hit_noise_voxels = 0\n", "map.max_hit_noise_voxels"),
+        ("[map]\nfar_hit_noise_voxels = 0.2\n", "map.far_hit_noise_voxels"),
+        ("[map]\nfar_hit_noise_voxels = -1\n", "map.far_hit_noise_voxels"),
+        ("[map]\nfar_hit_returns = 0\n", "map.far_hit_returns"),
+        ("[map]\nfar_hit_returns = 1.5\n", "map.far_hit_returns"),
         ("[guidance]\nview_fov_fraction = 1.5\n", "guidance.view_fov_fraction"),
         ("[guidance]\nview_goals = 1\n", "guidance.view_goals"),
         ("[exploration]\nmax_tie_fraction = 0\n", "exploration.max_tie_fraction"),
@@ -135,6 +139,7 @@ SECTIONS = typing.get_type_hints(Config)
 INT_BOUNDS = {
     "camera.width_px": 4096,
     "camera.height_px": 4096,
+    "map.far_hit_returns": 65535,
     "exploration.split_min_explored_voxels": 2**31 - 1,
     "exploration.max_tie_voxels": 2**31 - 1,
     "exploration.min_unexplored_voxels": 2**31 - 1,

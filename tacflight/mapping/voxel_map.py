@@ -27,6 +27,19 @@ How a frame is integrated
   bound, far returns scatter phantom obstacles over open space and doorways (the office,
   tactical, with a D435's noise: 18 % of the occupied voxels 85 s into the flight lay more
   than a voxel from any solid, against 0.7 % with the model).
+* *Far returns* (``MapParams.far_hit_noise_voxels``; off by default), those past the hit
+  bound but within that one, are no hits one by one: noise spreads a surface's returns along
+  the rays over a few voxels, densest at the surface. Each voxel counts the far returns that
+  fall in it, and a miss resets its count. An unexplored voxel is a hit once its count n
+  reaches ``far_hit_returns``, is at least half the mean count of the voxels one voxel of
+  range in front of its returns along their rays, exceeds the mean count m of the voxels as
+  far behind them by two standard deviations of the difference (n - m > 2 √(n + m)), and
+  none of those voxels is occupied (a surface there explains the returns beside it): the
+  surface's voxel, not the ones beside it, which a looser hit bound marks (see
+  ``max_hit_noise_voxels``). A surface on a voxel face splits its returns evenly between the
+  two voxels; the rules give it to the voxel behind, as ``hit_offset_m`` does an exact
+  return. Far returns only ever mark unexplored voxels: what the map has seen is updated by
+  hits and misses alone.
 * In one frame each voxel is updated at most once, and a hit wins over a miss (OctoMap's rule,
   so that grazing rays do not punch holes into surfaces).
 
@@ -143,6 +156,10 @@ class VoxelMap:
         self._log_odds = np.zeros(shape, dtype=np.float32)
         self._state = np.zeros(shape, dtype=np.uint8)
         self._mark = np.zeros(self.grid.n_voxels, dtype=bool)  # scratch, always all False
+        # The far returns each voxel has gathered since its last miss (far hits on only).
+        self._far_counts: np.ndarray | None = None
+        if params.depth_noise_std_m > 0.0 and params.far_hit_noise_voxels > 0.0:
+            self._far_counts = np.zeros(self.grid.n_voxels, dtype=np.uint16)
         self._version = 0
         self._cameras: dict[CameraParams, _CameraCache] = {}
         # Derived state, rebuilt on first use after a change: (version, tables).
@@ -209,6 +226,7 @@ class VoxelMap:
         new._log_odds = self._log_odds.copy()
         new._state = self._state.copy()
         new._mark = np.zeros_like(self._mark)
+        new._far_counts = None if self._far_counts is None else self._far_counts.copy()
         new._cameras = dict(self._cameras)
         new._o_pending = None if self._o_pending is None else list(self._o_pending)
         new._field = copy.copy(self._field)
@@ -249,6 +267,7 @@ class VoxelMap:
             no_return = np.isnan(depth) | (ranges > max_range)
         # Free range per pixel: up to the return, or up to max range when there is none.
         returned, free_to = hit, ranges
+        far = None
         noise = self.params.depth_noise_std_m
         if noise > 0.0:
             # The camera's noise model: a return clears only up to n sigma short of its range,
@@ -260,6 +279,9 @@ class VoxelMap:
                     np.float32(0))
                 hit = returned & (sigma <= np.float32(self.params.max_hit_noise_voxels *
                                                       self.grid.voxel_size_m))
+                if self._far_counts is not None:
+                    far = returned & ~hit & (sigma <= np.float32(
+                        self.params.far_hit_noise_voxels * self.grid.voxel_size_m))
         free_range = np.where(returned, free_to, np.where(no_return, max_range, np.float32(0)))
         n_rays = int(np.count_nonzero(free_range))
 
@@ -271,6 +293,9 @@ class VoxelMap:
             free_flat = free_flat[~mark[free_flat]]
         finally:
             mark[hit_flat] = False
+        if far is not None:
+            hit_flat = self._far_hits(self._far_cells(cache, depth, far, rotation, origin),
+                                      hit_flat, free_flat)
         update = self._apply(hit_flat, free_flat)
         return MapUpdate(
             update.changed,
@@ -302,6 +327,8 @@ class VoxelMap:
         }[state]
         self._log_odds.reshape(-1)[flat] = value
         self._state.reshape(-1)[flat] = state
+        if self._far_counts is not None:
+            self._far_counts[flat] = 0
         return self._changes(flat, before)
 
     def _validated(self, frame: DepthFrame, pose: Pose) -> tuple[np.ndarray, CameraParams]:
@@ -411,6 +438,61 @@ class VoxelMap:
         # it wants: a boolean compress of one row is much cheaper than gathering columns.
         i, j, k = cells.astype(np.int32)
         return (i * grid.shape[1] + j) * grid.shape[2] + k, inside
+
+    def _far_cells(self, cache: _CameraCache, depth: np.ndarray, far: np.ndarray,
+                   rotation: np.ndarray, origin: np.ndarray
+                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """For each of one frame's far returns (``far``, (H*W,) pixels) that ends inside V:
+        the flat index of the voxel it ends in, and of the voxels one voxel of range in front
+        of and behind that point along its ray (-1 outside V)."""
+        idx = np.flatnonzero(far)
+        rays = cache.rays_t[:, idx]
+        t = depth[idx] + cache.offset_per_depth[idx]
+        step = np.float32(self.grid.voxel_size_m) / cache.range_scale[idx]  # one voxel of range
+        with np.errstate(invalid="ignore"):
+            at, inside = self._end_cells(rays, t, rotation, origin)
+            front, front_in = self._end_cells(rays, t - step, rotation, origin)
+            back, back_in = self._end_cells(rays, t + step, rotation, origin)
+        return (at[inside].astype(np.int64), np.where(front_in, front, -1)[inside],
+                np.where(back_in, back, -1)[inside])
+
+    def _far_hits(self, cells: tuple[np.ndarray, np.ndarray, np.ndarray],
+                  hit_flat: np.ndarray, free_flat: np.ndarray) -> np.ndarray:
+        """Count one frame's far returns into their voxels (a miss resets a voxel's count,
+        this frame's misses included: a ray passed through it), and return the hits with the
+        unexplored voxels added that are the densest of far returns along their rays (the
+        module docstring)."""
+        counts = self._far_counts
+        assert counts is not None
+        at, front, back = cells
+        if at.size:
+            voxels, which, n = np.unique(at, return_inverse=True, return_counts=True)
+            counts[voxels] = np.minimum(counts[voxels].astype(np.int64) + n, 65535)
+        if free_flat.size:
+            counts[free_flat] = 0
+        if not at.size:
+            return hit_flat
+        # Per voxel: its count, the mean count of the voxels in front of and behind its
+        # returns along their rays, and whether one of those is occupied.
+        here = counts[voxels].astype(np.float64)
+        state = self._state.reshape(-1)
+        beside_mean = []
+        blocked = np.zeros(voxels.size, dtype=bool)
+        for beside in (front, back):
+            inside = beside >= 0
+            c = np.where(inside, counts[np.maximum(beside, 0)], 0).astype(np.float64)
+            beside_mean.append(np.bincount(which, weights=c, minlength=voxels.size) / n)
+            occupied = inside & (state[np.maximum(beside, 0)] == OCCUPIED)
+            blocked |= np.bincount(which, weights=occupied, minlength=voxels.size) > 0
+        in_front, behind = beside_mean
+        # Ties go to the voxel behind, as the hit offset sends an exact return on a face:
+        # noise splits the returns of a surface on a voxel face evenly between the two.
+        densest = ((here >= self.params.far_hit_returns) & (2.0 * here >= in_front)
+                   & (here > behind) & ((here - behind) ** 2 > 4.0 * (here + behind)))
+        densest &= ~blocked & (state[voxels] == UNEXPLORED)
+        if not densest.any():
+            return hit_flat
+        return np.union1d(hit_flat, voxels[densest])
 
     def _free_voxels(
         self,

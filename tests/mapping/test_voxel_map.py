@@ -169,6 +169,91 @@ def test_with_the_noise_model_returns_past_a_surface_do_not_erase_it() -> None:
         assert voxel_state(m, [3.1, 3.1, 1.5]) == after, noise
 
 
+FAR = MapParams(bounds_min_m=(0, 0, 0), bounds_max_m=(10, 6, 3), depth_noise_std_m=0.01,
+                far_hit_noise_voxels=0.75, far_hit_returns=12)
+
+
+def test_far_returns_become_hits_once_a_voxel_has_gathered_enough() -> None:
+    # A wall at depth 3.0 (plane x = 4.1): σ = 0.09 m = 0.45 voxel, past the hit bound
+    # (0.25) and within the far bound (0.75). The voxel on the optical axis (y 3.0-3.2,
+    # z 1.4-1.6: 0.1 m either side of the camera at 3 m, 1.07 px at 32 px per unit of
+    # depth) holds the returns of 2 x 2 pixels a frame: 4, 8, then 12 = far_hit_returns
+    # (and 12 is more than 3 √12 above the none behind it).
+    pose = Pose.from_yaw([1.1, 3.1, 1.5], 0.0)
+    m = VoxelMap(FAR)
+    for _ in range(2):
+        m.integrate(wall_frame(3.0), pose)
+    assert _axis_states(m, [3.9, 4.1, 4.3]) == [UNEXPLORED] * 3
+    update = m.integrate(wall_frame(3.0), pose)
+    assert _axis_states(m, [3.9, 4.1, 4.3]) == [UNEXPLORED, OCCUPIED, UNEXPLORED]
+    assert update.occupied_added.size > 0
+    # Without far hits the same frames leave the wall unexplored.
+    m = VoxelMap(dataclasses.replace(FAR, far_hit_noise_voxels=0.0))
+    for _ in range(4):
+        m.integrate(wall_frame(3.0), pose)
+    assert not m.occupied.any()
+    # What the map has seen is left to hits and misses: after a frame with nothing in range
+    # (free to 8 m), the far wall leaves the voxel free.
+    m = VoxelMap(FAR)
+    m.integrate(empty_frame(), pose)
+    for _ in range(4):
+        m.integrate(wall_frame(3.0), pose)
+    assert _axis_states(m, [4.1]) == [FREE]
+    # Beyond the far bound (depth 4.0: σ = 0.16 m = 0.8 voxel) returns only clear.
+    m = VoxelMap(FAR)
+    for _ in range(4):
+        m.integrate(wall_frame(4.0), pose)
+    assert not m.occupied.any()
+
+
+@pytest.mark.parametrize("depth", [3.0, 2.9])
+def test_far_hits_mark_where_noisy_returns_lie_densest_not_the_layers_beside_it(depth) -> None:
+    # The wall through the camera's noise model (σ = 0.09 m on the axis, seeded): the returns
+    # scatter over the wall's voxel layer and the ones in front and behind. At depth 3.0 the
+    # wall (x = 4.1) is mid-layer, 13 % of the returns fall in front of the layer 4.0-4.2 and
+    # 13 % behind; at 2.9 it lies on the layer's face (x = 4.0) and splits its returns evenly
+    # with the layer in front, and goes, as an exact return would, to the layer behind it.
+    # The bundled camera (160 x 120 pixels, 90°: some 20 returns a frame per voxel of the
+    # layer) and the default far_hit_returns.
+    camera = CameraParams(max_range_m=8.0)
+    pose = Pose.from_yaw([1.1, 3.1, 1.5], 0.0)
+    rng = np.random.default_rng(3)
+    m = VoxelMap(dataclasses.replace(FAR, far_hit_returns=MapParams().far_hit_returns))
+    for _ in range(12):
+        noise = rng.standard_normal((camera.height_px, camera.width_px)) * 0.01 * depth ** 2
+        m.integrate(DepthFrame((depth + noise).astype(np.float32), camera), pose)
+    # The layers x = 3.8-4.0, 4.0-4.2 and 4.2-4.4 where the camera sees them (|y - 3.1|
+    # and |z - 1.5| within 1.9 m and 1.4 m of the axis).
+    i = m.grid.index_of(np.array([[3.9, 0, 0], [4.1, 0, 0], [4.3, 0, 0]]))[:, 0]
+    j0, j1 = m.grid.index_of(np.array([[0, 1.2, 0.1], [0, 5.0, 2.9]]))[:, 1]
+    k0, k1 = m.grid.index_of(np.array([[0, 0, 0.1], [0, 0, 2.9]]))[:, 2]
+    occupied = [float(m.occupied[x, j0:j1, k0:k1].mean()) for x in i]
+    # (Without the rules on the voxels in front and behind: 16 % and 32 % beside the layer
+    # at depth 3.0; measured with them: under 1 % at 3.0, 5 % in front at 2.9.)
+    assert occupied[1] > 0.85, occupied
+    assert occupied[0] < 0.1 and occupied[2] < 0.1, occupied
+
+
+def test_a_miss_resets_the_far_returns_a_voxel_has_gathered() -> None:
+    # On the optical axis, 4 returns a frame per voxel (far_hit_returns = 12). F = x 3.8-4.0
+    # gathers far returns while already free; S = x 4.0-4.2 behind it, unexplored, then
+    # gathers 12: it is a hit only if F's count was reset by the miss between, else F's 28
+    # outnumber it more than twice. A wall at depth 3.3 (x = 4.4) clears up to 3 σ short,
+    # x = 4.07: F's centre (3.9) is missed, S's (4.1) is not.
+    pose = Pose.from_yaw([1.1, 3.1, 1.5], 0.0)
+    for miss, after in ((True, OCCUPIED), (False, UNEXPLORED)):
+        m = VoxelMap(FAR)
+        m.integrate(wall_frame(3.3), pose)
+        for _ in range(7):
+            m.integrate(wall_frame(2.85), pose)  # x = 3.95, in F; clears up to x = 3.71
+        assert _axis_states(m, [3.9, 4.1]) == [FREE, UNEXPLORED]
+        if miss:
+            m.integrate(wall_frame(3.3), pose)
+        for _ in range(3):
+            m.integrate(wall_frame(2.95), pose)  # x = 4.05, in S
+        assert _axis_states(m, [3.9, 4.1]) == [FREE, after], miss
+
+
 def test_hit_wins_over_miss_within_one_frame() -> None:
     """A voxel that some rays end in while another ray passes through it counts as hit only.
 

@@ -63,13 +63,15 @@ def test_test_room_mission_covers_without_collision_and_lands() -> None:
 def test_a_noisy_camera_the_map_models_still_covers_without_collision() -> None:
     # Depth noise of 0.01 m at 1 m (a RealSense D435's specification: 4 cm at 2 m), simulated
     # by the camera and modelled by the map (the bundled tactical-greedy-noisy preset, which
-    # adds config/camera/d435-noise.toml): the mission still covers, lands at the start, and
-    # keeps its distance (tactical measured 0.985, 0.66 m; reckless 0.990, 0.54 m). (This room
+    # adds config/camera/d435-noise.toml, far hits included): the mission still covers,
+    # lands at the start, and keeps its distance (measured 0.991 in 92 s, 0.63 m; without
+    # far hits 0.985 in 169 s, 0.66 m; reckless without them 0.990, 0.54 m). (This room
     # is seen from close by, and covers without the model too, 0.975 / 0.990; where the model
     # is needed, and the unit tests of what it does: the README's "The voxel map",
     # test_voxel_map.py.)
     cfg = load_config("tactical-greedy-noisy")
     assert cfg.camera.noise_std_m == cfg.map.depth_noise_std_m == 0.01
+    assert cfg.map.far_hit_noise_voxels == 0.75
     assert cfg.trajectory == load_config("tactical-greedy").trajectory
     f = run_mission(load_world("test_room"), cfg, seed=0, max_sim_time_s=400.0).figures
     assert f["terminated"] == "covered", f["terminated"]
