@@ -80,8 +80,8 @@ class ServiceParams:
     auto_start: bool = True
     """Start the first mission as soon as the vehicle is healthy (true), or wait for a
     ``start`` command from the ground station (false); either way a failed arming is tried
-    again until the mission flies, and the missions after it wait for ``start``. Default
-    true."""
+    again until the mission flies (or a ``pause`` or ``land`` command withdraws the start),
+    and the missions after it wait for ``start``. Default true."""
     exit_when_done: bool = False
     """Exit (status 0) once the mission has landed, instead of waiting for the next
     ``start``. Default false."""

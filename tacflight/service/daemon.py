@@ -368,7 +368,7 @@ class FlightDaemon:
         # A mission is asked for by auto_start (the first one: not after a resumed one) or
         # by a start command, and stays asked for until one has flown: an arming that fails
         # (refused, or its COMMAND_ACK lost on a lossy link) is tried again after 5 s
-        # without another start command.
+        # without another start command, unless a pause or land command withdraws it.
         wanted = self.sp.auto_start
         if self.sp.resume and await self._try_resume():
             wanted = False
@@ -386,7 +386,9 @@ class FlightDaemon:
                     await asyncio.sleep(0.1)
                 wanted = True
             if not await self._arm_and_take_off():
-                await self.sleep(5.0)
+                if await self._withdrawn_within(5.0):
+                    log.info("arming not tried again: the ground station withdrew the start")
+                    wanted = False
                 continue
             wanted = False  # after a mission, the next one waits for "start"
             await self._fly_until_landed()
@@ -395,6 +397,16 @@ class FlightDaemon:
             if self.sp.exit_when_done:
                 self._stop.set()
                 return
+
+    async def _withdrawn_within(self, vehicle_s: float) -> bool:
+        """Wait ``vehicle_s`` seconds of vehicle time; ``True`` at once if a pause or land
+        command comes meanwhile (other commands are dropped, as while waiting to fly)."""
+        t_end = time.monotonic() + max(0.0, vehicle_s) / self.sp.time_scale
+        while time.monotonic() < t_end:
+            if {"pause", "land"} & set(self._drain_commands()):
+                return True
+            await asyncio.sleep(0.05)
+        return False
 
     def _healthy_now(self) -> list[str]:
         """What keeps the vehicle from flying a mission now (empty: nothing)."""
