@@ -228,8 +228,9 @@ def test_far_hits_mark_where_noisy_returns_lie_densest_not_the_layers_beside_it(
     j0, j1 = m.grid.index_of(np.array([[0, 1.2, 0.1], [0, 5.0, 2.9]]))[:, 1]
     k0, k1 = m.grid.index_of(np.array([[0, 0, 0.1], [0, 0, 2.9]]))[:, 2]
     occupied = [float(m.occupied[x, j0:j1, k0:k1].mean()) for x in i]
-    # (Without the rules on the voxels in front and behind: 16 % and 32 % beside the layer
-    # at depth 3.0; measured with them: under 1 % at 3.0, 5 % in front at 2.9.)
+    # (Without the rules on the voxels in front and behind: 54 % in front and 100 % behind
+    # at depth 3.0, 98 % in front at 2.9; measured with them: under 1 % at 3.0, 5 % in
+    # front at 2.9.)
     assert occupied[1] > 0.85, occupied
     assert occupied[0] < 0.1 and occupied[2] < 0.1, occupied
 
