@@ -6,7 +6,7 @@ no OctoMap library to save its map. Writing them is the callers' (``guidance.sav
 daemon, the ground station): the mapping does no I/O.
 
 The format (OctoMap's ``OccupancyOcTreeBase::writeBinaryNode``, checked against the library's
-own reader and writer in ``tests/mapping/test_octomap_io.py``):
+own reader and writer in ``tests/mapping/test_octomap_bt.py``):
 
 * a text header: the line ``# Octomap OcTree binary file``, comment lines starting with ``#``,
   then ``id OcTree``, ``size N`` (the number of nodes of the tree, the root included),
