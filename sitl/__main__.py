@@ -29,6 +29,7 @@ from typing import Any
 from sitl.mavlink_io import DEFAULT_LINKS, LinkConfig, parse_signing_key
 from sitl.server import DEFAULT_ZENOH_ENDPOINT, SitlConfig, SitlServer
 from sitl.world import DEFAULT_WORLD
+from tacflight.lifeline import exit_with_parent
 from tacflight.params import load_config
 
 log = logging.getLogger("sitl")
@@ -138,6 +139,7 @@ async def _serve(config: SitlConfig, record: str | None = None) -> None:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the SITL until interrupted; returns the exit status (2 for bad arguments)."""
+    exit_with_parent()  # started by the demo or the tests: end with them (lifeline.py)
     parser = build_parser()
     args = parser.parse_args(argv)
     logging.basicConfig(level=getattr(logging, args.log_level),

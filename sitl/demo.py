@@ -42,6 +42,8 @@ from typing import Any
 
 import numpy as np
 
+from tacflight.lifeline import child_env
+
 log = logging.getLogger("tacflight.demo")
 
 DEMO_VEHICLE_ID = "demo"
@@ -234,8 +236,9 @@ def run_demo(world_name: str | None = None, preset: str = "tactical-greedy", *,
         checkpoint_dir=ckpt_dir,
         extra=daemon_extra_config))
     record_path = work / "sitl-record.json"
-    env = dict(os.environ, PYTHONUNBUFFERED="1", OMP_NUM_THREADS="1",
-               OPENBLAS_NUM_THREADS="1")
+    # Killed outright, the demo takes its SITL and daemon with it (tacflight/lifeline.py).
+    env = child_env(dict(os.environ, PYTHONUNBUFFERED="1", OMP_NUM_THREADS="1",
+                         OPENBLAS_NUM_THREADS="1"))
     sitl_cmd = [sys.executable, "-m", "sitl", "--world", str(world_name), "--speedup",
                 repr(speedup), "--mavlink",
                 f"udp://127.0.0.1:{mav_port}?bind=127.0.0.1:{sitl_port}&streams=onboard",

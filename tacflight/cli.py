@@ -16,6 +16,7 @@ import sys
 from importlib.metadata import entry_points
 
 from tacflight import __version__
+from tacflight.lifeline import exit_with_parent
 
 COMMAND_GROUP = "tacflight.commands"
 
@@ -40,6 +41,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     """Run the ``tacflight`` command line; returns the exit status."""
+    exit_with_parent()  # started by the demo or the tests: end with them (lifeline.py)
     # One BLAS thread unless told otherwise, before any sub-command imports numpy: the hot
     # paths are many small products and idle OpenBLAS threads spin (measured: twice the CPU
     # for the same mission on a 2-core machine). The thread count also changes the last bits

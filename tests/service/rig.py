@@ -23,9 +23,12 @@ import numpy as np
 
 from sitl.demo import daemon_config_text, free_port
 from sitl.world import load_world
+from tacflight.lifeline import child_env
 from tacflight.params import load_config, resolve_config_path
 from tacflight.service.config import DaemonConfig, load_daemon_config
 
+# A test killed outright (a CI timeout) takes its SITL and daemon with it (tacflight/lifeline.py):
+# child_env at the spawn, in the process that spawns.
 ENV = dict(os.environ, PYTHONUNBUFFERED="1", OMP_NUM_THREADS="1", OPENBLAS_NUM_THREADS="1")
 
 
@@ -80,7 +83,7 @@ class Rig:
                "--zenoh", f"tcp/127.0.0.1:{self.zenoh_port}", "--config",
                str(self.preset_path), "--record", str(self.workdir / "sitl-record.json"),
                *self.sitl_args]
-        self.sitl = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=ENV)
+        self.sitl = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=child_env(ENV))
         _wait_port(self.zenoh_port, self.sitl, 30.0)
 
     async def start_relay(self, faults: Any = None) -> Any:
@@ -97,7 +100,7 @@ class Rig:
         self._logs.append(log)
         self.daemon_proc = subprocess.Popen(
             [sys.executable, "-m", "tacflight.cli", "run", "--config", str(self.config_path),
-             *extra_args], stdout=log, stderr=subprocess.STDOUT, env=ENV)
+             *extra_args], stdout=log, stderr=subprocess.STDOUT, env=child_env(ENV))
         return self.daemon_proc
 
     def daemon_log(self) -> str:

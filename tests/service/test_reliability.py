@@ -20,6 +20,7 @@ import pytest
 
 from sitl.faults import DepthFaultRelay, FrameFaults, RelayFaults
 from sitl.metrics import coverage_counts
+from tacflight.lifeline import child_env
 from tacflight.service import zenoh_io
 from tacflight.service.checkpoint import checkpoint_path, load_checkpoint
 from tacflight.service.daemon import MissionPhase
@@ -244,7 +245,7 @@ def test_key_material_never_reaches_the_log(tmp_path):
     log = (tmp_path / "daemon.log").open("wb")
     proc = subprocess.Popen(
         [*_python(), "-m", "tacflight.cli", "--log-level", "DEBUG", "run", "--config",
-         str(rig.config_path)], stdout=log, stderr=subprocess.STDOUT)
+         str(rig.config_path)], stdout=log, stderr=subprocess.STDOUT, env=child_env())
     rig.daemon_proc = proc
     try:
         wait_for_log(rig, "mission: takeoff -> explore", 120)

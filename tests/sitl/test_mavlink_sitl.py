@@ -46,6 +46,7 @@ from sitl.mavlink_io import (
     yaw_ned_to_enu,
 )
 from sitl.server import SitlConfig, SitlServer
+from tacflight.lifeline import child_env
 from tacflight.messages import quat_from_euler, quat_to_euler
 
 REPO = Path(__file__).resolve().parents[2]
@@ -865,7 +866,8 @@ def test_process_speaks_mavlink_publishes_depth_frames_and_stops_on_sigterm():
         proc = subprocess.Popen(
             [sys.executable, "-m", "sitl", "--mavlink", client.url, "--zenoh",
              f"tcp/127.0.0.1:{port}", "--vehicle-id", "testcopter", "--speedup", "2",
-             "--log-level", "WARNING"], cwd=REPO, env={**os.environ, "PYTHONPATH": str(REPO)})
+             "--log-level", "WARNING"], cwd=REPO,
+            env=child_env({**os.environ, "PYTHONPATH": str(REPO)}))
         frames: list[bytes] = []
         session = None
         try:

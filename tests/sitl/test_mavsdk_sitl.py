@@ -34,6 +34,7 @@ from mavsdk.asyncio.plugins.telemetry import FlightMode, LandedState, TelemetryA
 
 from sitl.autopilot import FlightMode as SitlMode
 from sitl.autopilot import MavState
+from tacflight.lifeline import child_env
 from tests.sitl.test_mavlink_sitl import MavClient
 
 REPO = Path(__file__).resolve().parents[2]
@@ -57,7 +58,7 @@ def sitl_process(api_port: int, gcs: MavClient) -> Iterator[subprocess.Popen[byt
         [sys.executable, "-m", "sitl", "--mavlink", f"udp://127.0.0.1:{api_port}",
          "--mavlink", gcs.url + "?streams=normal", "--zenoh", "off", "--speedup", str(SPEEDUP),
          "--log-level", "WARNING"],
-        cwd=REPO, env={**os.environ, "PYTHONPATH": str(REPO)})
+        cwd=REPO, env=child_env({**os.environ, "PYTHONPATH": str(REPO)}))
     try:
         yield proc
     finally:
