@@ -1,7 +1,7 @@
 """Soak: fly whole missions over randomly generated indoor worlds with each preset.
 
 ``tacflight bench soak [--worlds N] [--presets A,B] [--seed S] [--size any|small|medium|large]
-[--max-sim-time S] [--min-coverage C] [--save-failures DIR] [--json PATH]`` (or
+[--max-sim-time S] [--min-coverage C] [--save-failures DIR] [--jobs N] [--json PATH]`` (or
 ``python -m sitl.bench.soak ...``) generates ``N`` worlds (:func:`sitl.worldgen.generate_world`
 with seeds ``S, S + 1, ...``), flies :func:`sitl.mission.run_mission` on each with every
 preset, prints a markdown table of coverage, collisions and how each mission ended, and
@@ -66,6 +66,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="write the worlds of failed missions here (soak-failures)")
     parser.add_argument("--bad-inputs", type=int, default=2000,
                         help="mutated inputs fed to each reader (2000; 0 skips)")
+    parser.add_argument("--jobs", type=int, default=1,
+                        help="missions flown at once, each in its own process (1); the "
+                             "figures are the same, the wall times those of a shared machine")
 
 
 BAD_INPUT_KINDS = ("depth_frame", "mavlink_daemon", "mavlink_sitl", "config")
@@ -202,65 +205,99 @@ def failure_reason(figures: dict[str, Any], min_coverage: float = MIN_COVERAGE) 
     return "; ".join(reasons) or None
 
 
+def _soak_row(job: tuple[int, str, str, float, float]) -> dict[str, Any]:
+    """One soak mission, ``(world seed, size, preset, max sim time, min coverage)``: its row
+    (module docstring). A top-level function: ``--jobs`` runs it in worker processes."""
+    from sitl.mission import run_mission
+    from sitl.worldgen import generate_world
+    from tacflight.params import load_config
+
+    world_seed, size, preset, max_sim_time_s, min_coverage = job
+    world = generate_world(world_seed, size=size)
+    result = run_mission(world, load_config(preset), world_name=world.name,
+                         preset_name=preset, seed=world_seed, max_sim_time_s=max_sim_time_s)
+    f = result.figures
+    reason = failure_reason(f, min_coverage)
+    return {
+        "world": world.name, "world_seed": world_seed, "size": size,
+        "extent_m": [round(float(v), 3) for v in world.extent_m],
+        "boxes": len(world.boxes), "preset": preset,
+        "terminated": f["terminated"], "coverage": f["coverage"],
+        "coverage_at_mission_end": f["coverage_at_mission_end"],
+        "collisions": f["collisions"], "min_clearance_m": f["min_clearance_m"],
+        "min_clearance_time_s": f["min_clearance_time_s"],
+        "tracking_error_m": f["tracking_error_m"],
+        "mission_time_s": f["mission_time_s"], "sim_time_s": f["sim_time_s"],
+        "landed": f["landed"], "wall_s": f["wall_s"],
+        "passed": reason is None, "reason": reason,
+        "coverage_times_s": f["coverage_times_s"],
+        "views_from_s": f["views_from_s"], "coverage_at_views": f["coverage_at_views"],
+        "counters": f["counters"], "goal_selection": f["goal_selection"],
+    }
+
+
 def run_soak(n_worlds: int, presets: Sequence[str] = DEFAULT_PRESETS, seed: int = 0, *,
              size: str = "any", max_sim_time_s: float = 1800.0,
              min_coverage: float = MIN_COVERAGE, save_dir: str | Path | None = None,
-             on_run: Callable[[dict[str, Any]], None] | None = None) -> dict[str, Any]:
+             on_run: Callable[[dict[str, Any]], None] | None = None,
+             jobs: int = 1) -> dict[str, Any]:
     """Fly every preset on ``n_worlds`` generated worlds (module docstring); returns the
-    figures. ``on_run(row)`` is called after each mission (progress). ``save_dir``: where
-    failing worlds are written (None: nowhere). Raises ``ValueError`` for ``n_worlds < 1``,
+    figures. ``on_run(row)`` is called after each mission (progress; with ``jobs`` > 1 in the
+    order they end). ``save_dir``: where failing worlds are written (None: nowhere).
+    ``jobs``: missions flown at once, each in its own process; the runs, the failures and
+    their order are the same whatever the count (lockstep, seeded), the wall times those of
+    missions sharing the machine. Raises ``ValueError`` for ``n_worlds < 1``, ``jobs < 1``,
     no presets, a bad seed or size, or a preset that does not load.
     """
-    from sitl.mission import run_mission
     from sitl.worldgen import generate_world, generated_comment, save_world
     from tacflight.params import load_config
 
     if isinstance(n_worlds, bool) or not isinstance(n_worlds, int) or n_worlds < 1:
         raise ValueError(f"n_worlds must be an integer >= 1, got {n_worlds!r}")
+    if isinstance(jobs, bool) or not isinstance(jobs, int) or jobs < 1:
+        raise ValueError(f"jobs must be an integer >= 1, got {jobs!r}")
     if not presets:
         raise ValueError("presets must name at least one preset")
-    configs = {name: load_config(name) for name in presets}
-    runs: list[dict[str, Any]] = []
-    failures: list[dict[str, Any]] = []
+    for name in presets:  # a preset that does not load fails here, before any flight
+        load_config(name)
+    for i in range(n_worlds):  # likewise a bad seed or size (and it is cheap)
+        generate_world(seed + i, size=size)
+    todo = [(seed + i, size, preset, float(max_sim_time_s), float(min_coverage))
+            for i in range(n_worlds) for preset in presets]
+    rows: list[dict[str, Any] | None] = [None] * len(todo)
+    saved: dict[int, str | None] = {}  # world seed -> the failing world's file
     wall0 = time.perf_counter()
-    for i in range(n_worlds):
-        world_seed = seed + i
-        world = generate_world(world_seed, size=size)
-        extent = world.extent_m
-        saved: str | None = None
-        for preset, config in configs.items():
-            result = run_mission(world, config, world_name=world.name, preset_name=preset,
-                                 seed=world_seed, max_sim_time_s=max_sim_time_s)
-            f = result.figures
-            reason = failure_reason(f, min_coverage)
-            row = {
-                "world": world.name, "world_seed": world_seed, "size": size,
-                "extent_m": [round(float(v), 3) for v in extent],
-                "boxes": len(world.boxes), "preset": preset,
-                "terminated": f["terminated"], "coverage": f["coverage"],
-                "coverage_at_mission_end": f["coverage_at_mission_end"],
-                "collisions": f["collisions"], "min_clearance_m": f["min_clearance_m"],
-                "min_clearance_time_s": f["min_clearance_time_s"],
-                "tracking_error_m": f["tracking_error_m"],
-                "mission_time_s": f["mission_time_s"], "sim_time_s": f["sim_time_s"],
-                "landed": f["landed"], "wall_s": f["wall_s"],
-                "passed": reason is None, "reason": reason,
-                "coverage_times_s": f["coverage_times_s"],
-                "views_from_s": f["views_from_s"], "coverage_at_views": f["coverage_at_views"],
-                "counters": f["counters"], "goal_selection": f["goal_selection"],
-            }
-            if reason is not None:
-                if save_dir is not None and saved is None:
-                    saved = str(save_world(world, Path(save_dir) / f"{world.name}.toml",
-                                           comment=generated_comment(world_seed, size)))
-                failures.append({"world_seed": world_seed, "world": world.name,
-                                 "preset": preset, "reason": reason, "file": saved})
-                log.warning("soak: %s with %s failed: %s (replay: tacflight sim --world %s "
-                            "--preset %s)", world.name, preset, reason,
-                            saved or f"<generate_world({world_seed}, size={size!r})>", preset)
-            runs.append(row)
-            if on_run is not None:
-                on_run(row)
+
+    def finished(k: int, row: dict[str, Any]) -> None:
+        rows[k] = row
+        world_seed, reason = row["world_seed"], row["reason"]
+        if reason is not None:
+            if world_seed not in saved:
+                saved[world_seed] = None if save_dir is None else str(save_world(
+                    generate_world(world_seed, size=size),
+                    Path(save_dir) / f"{row['world']}.toml",
+                    comment=generated_comment(world_seed, size)))
+            log.warning("soak: %s with %s failed: %s (replay: tacflight sim --world %s "
+                        "--preset %s)", row["world"], row["preset"], reason,
+                        saved[world_seed] or f"<generate_world({world_seed}, size={size!r})>",
+                        row["preset"])
+        if on_run is not None:
+            on_run(row)
+
+    if jobs == 1 or len(todo) == 1:
+        for k, job in enumerate(todo):
+            finished(k, _soak_row(job))
+    else:
+        from concurrent.futures import ProcessPoolExecutor, as_completed
+
+        with ProcessPoolExecutor(max_workers=min(jobs, len(todo))) as pool:
+            futures = {pool.submit(_soak_row, job): k for k, job in enumerate(todo)}
+            for future in as_completed(futures):
+                finished(futures[future], future.result())
+    runs = [row for row in rows if row is not None]
+    failures = [{"world_seed": r["world_seed"], "world": r["world"], "preset": r["preset"],
+                 "reason": r["reason"], "file": saved.get(r["world_seed"])}
+                for r in runs if r["reason"] is not None]
     coverages = [r["coverage"] for r in runs]
     return {
         "worlds": n_worlds, "presets": list(presets), "seed": seed, "size": size,
@@ -336,7 +373,8 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
 
     result = run_soak(args.worlds, presets, args.seed, size=args.size,
                       max_sim_time_s=args.max_sim_time, min_coverage=args.min_coverage,
-                      save_dir=args.save_failures or None, on_run=progress)
+                      save_dir=args.save_failures or None, on_run=progress,
+                      jobs=args.jobs)
     if args.bad_inputs > 0:
         result["bad_inputs"] = bad_input_sweep(args.bad_inputs, args.seed)
         crashed = sum(v["crashed"] for v in result["bad_inputs"].values())

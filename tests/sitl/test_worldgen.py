@@ -232,6 +232,36 @@ def test_soak_records_a_cut_short_mission_as_a_replayable_failure(tmp_path: Path
     json.dumps(result)
     with pytest.raises(ValueError, match="n_worlds"):
         run_soak(0)
+    with pytest.raises(ValueError, match="jobs"):
+        run_soak(1, jobs=0)
+
+
+def _without_wall(result: dict) -> dict:
+    """The soak's figures without the wall times and the failing worlds' files."""
+    out = {k: v for k, v in result.items() if k != "wall_s"}
+    out["runs"] = [{k: v for k, v in r.items() if k != "wall_s"} for r in result["runs"]]
+    out["failures"] = [{k: v for k, v in f.items() if k != "file"} for f in result["failures"]]
+    return out
+
+
+def test_soak_in_worker_processes_gives_the_same_runs_in_the_same_order(tmp_path: Path) -> None:
+    from sitl.bench.soak import run_soak
+
+    args = dict(presets=["tactical-greedy", "reckless-systematic"], seed=3, size="small",
+                max_sim_time_s=8.0)
+    seen: list[tuple[int, str]] = []
+    one = run_soak(2, **args, save_dir=tmp_path / "one")
+    two = run_soak(2, **args, save_dir=tmp_path / "two", jobs=2,
+                   on_run=lambda r: seen.append((r["world_seed"], r["preset"])))
+    assert _without_wall(two) == _without_wall(one)
+    order = [(r["world_seed"], r["preset"]) for r in one["runs"]]
+    assert order == [(3, "tactical-greedy"), (3, "reckless-systematic"),
+                     (4, "tactical-greedy"), (4, "reckless-systematic")]
+    assert sorted(seen) == sorted(order)  # every mission reported, in the order they ended
+    # Cut short at 8 s, every mission fails; each failing world is written once.
+    assert two["failed"] == 4 and len(list((tmp_path / "two").iterdir())) == 2
+    assert [f["file"] for f in two["failures"]] == [
+        str(tmp_path / "two" / f"{r['world']}.toml") for r in two["runs"]]
 
 
 def test_the_bad_input_sweep_counts_every_input_and_nothing_crashes() -> None:
@@ -247,3 +277,27 @@ def test_the_bad_input_sweep_counts_every_input_and_nothing_crashes() -> None:
     assert out["depth_frame"]["altered"] == 0
     assert out["mavlink_daemon"]["altered"] == 0 and out["mavlink_sitl"]["altered"] == 0
     assert bad_input_sweep(300, seed=3) == out  # seeded
+
+
+def _late_first_row(job: tuple) -> dict:
+    """A stand-in for a soak mission whose first missions end last (worker processes)."""
+    import time as _time
+
+    world_seed, _, preset, _, _ = job
+    _time.sleep(0.4 * (13 - world_seed) + (0.2 if preset == "a" else 0.0))
+    return {"world": f"w{world_seed}", "world_seed": world_seed, "preset": preset,
+            "reason": None, "passed": True, "coverage": 1.0, "collisions": 0,
+            "min_clearance_m": 0.5, "sim_time_s": 1.0}
+
+
+def test_soak_keeps_the_run_order_when_missions_end_out_of_order(monkeypatch) -> None:
+    from sitl.bench import soak
+
+    monkeypatch.setattr("tacflight.params.load_config", lambda name: None)
+    monkeypatch.setattr(soak, "_soak_row", _late_first_row)
+    seen: list[tuple[int, str]] = []
+    result = soak.run_soak(2, ["a", "b"], 11, size="small", jobs=2,
+                           on_run=lambda r: seen.append((r["world_seed"], r["preset"])))
+    order = [(11, "a"), (11, "b"), (12, "a"), (12, "b")]
+    assert [(r["world_seed"], r["preset"]) for r in result["runs"]] == order
+    assert seen != order and sorted(seen) == order  # they did end out of order
