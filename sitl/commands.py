@@ -1,11 +1,12 @@
 """``tacflight sim``: a whole mission in the lockstep simulation, or the paper's Table I.
 
-``tacflight sim [--world PATH] [--preset NAME|PATH] [--seed N] [--json PATH] [--plot PATH]
-[--max-sim-time S] [--planner tactical|frontier] [--save-map PATH]`` flies one mission
-(:func:`sitl.mission.run_mission`) on the bundled default world when no world is given, shows
-a progress bar on a terminal and prints the figures. ``tacflight sim --table [--jobs N]`` flies both
-of the paper's presets and the nearest-frontier baseline on a world (N at a time, each in its
-own process) and prints Table I as markdown, the paper's figures beside ours.
+``tacflight sim [--world PATH] [--preset NAME|PATH] [--set TABLE.FIELD=VALUE ...] [--seed N]
+[--json PATH] [--plot PATH] [--max-sim-time S] [--planner tactical|frontier] [--save-map PATH]``
+flies one mission (:func:`sitl.mission.run_mission`) on the bundled default world when no world
+is given, shows a progress bar on a terminal and prints the figures; ``--set`` overrides a
+parameter of the preset. ``tacflight sim --table [--jobs N]`` flies both of the paper's presets
+and the nearest-frontier baseline on a world (N at a time, each in its own process) and prints
+Table I as markdown, the paper's figures beside ours.
 """
 
 from __future__ import annotations
@@ -54,13 +55,19 @@ def _fly(args: argparse.Namespace, preset: str, planner: str, show: bool = True)
 
     world_name = args.world or DEFAULT_WORLD
     world = load_world(world_name)
-    config = load_config(preset)
+    config = load_config(preset, args.set)
     bar = progress_bar() if show else None
     result = run_mission(world, config, world_name=str(world_name), preset_name=preset,
                          seed=args.seed, planner=planner, max_sim_time_s=args.max_sim_time,
                          progress=bar)
     if bar is not None:
         sys.stderr.write("\n")
+    if args.set:  # what the preset was flown with, after its name
+        figures = result.figures
+        items = list(figures.items())
+        at = [k for k, _ in items].index("preset") + 1
+        figures.clear()
+        figures.update([*items[:at], ("overrides", list(args.set)), *items[at:]])
     return world, result
 
 
@@ -123,6 +130,10 @@ def _run(args: argparse.Namespace) -> int:
     if args.jobs < 1:
         raise SystemExit(f"tacflight sim: --jobs must be >= 1, got {args.jobs}")
     if args.table:
+        from tacflight.params import load_config
+
+        for _, preset, _ in TABLE_RUNS:  # a bad --set fails here, before any flight
+            load_config(preset, args.set)
         runs: dict[str, dict[str, Any]] = {}
         if args.jobs == 1:
             for name, preset, planner in TABLE_RUNS:
@@ -172,6 +183,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:  # type: ignore[ty
                      help="draw the trajectory and the explored floor map (needs matplotlib)")
     sim.add_argument("--save-map", metavar="PATH",
                      help="save the map: PATH.bt as an OctoMap tree (octovis), else .npz")
+    sim.add_argument("--set", action="append", default=[], metavar="TABLE.FIELD=VALUE",
+                     help="override a parameter of the preset, repeatable (e.g. --set "
+                          "trajectory.max_speed_m_s=1.2); with --table, of every run's")
     sim.add_argument("--max-sim-time", type=float, default=1800.0,
                      help="give up after this much sim time [s] (1800)")
     sim.add_argument("--planner", choices=("tactical", "frontier"), default="tactical",

@@ -28,7 +28,7 @@ import sys
 import tomllib
 import types
 import typing
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, TypeVar
@@ -1279,15 +1279,53 @@ def read_table(path: Path, _seen: tuple[Path, ...] = ()) -> dict[str, Any]:
     return _merge(merged, table)
 
 
-def load_config(name_or_path: str | Path | None = None) -> Config:
+def parse_override(text: str) -> dict[str, Any]:
+    """One parameter override, ``TABLE.FIELD=VALUE`` (``exploration.min_unexplored_voxels=20``,
+    ``trajectory.max_speed_m_s=1.2``, ``guidance.view_goals=false``), as the nested table it
+    stands for, to merge over a config file's (as PX4's ``param set`` over its defaults).
+
+    VALUE is read as a TOML value: a number, ``true`` / ``false``, an array (``[0.1, 0.2]``) or
+    a quoted string; a bare word that is none of those is taken as a string. Raises
+    ``ValueError`` naming what is wrong; whether the field exists and takes that value is
+    checked when the config is built, with the field's name.
+    """
+    key, sep, value = text.partition("=")
+    parts = [part.strip() for part in key.split(".")]
+    value = value.strip()
+    if not sep or not value or len(parts) < 2 or not all(parts):
+        raise ValueError(f"an override must be TABLE.FIELD=VALUE, got {text!r}")
+    try:
+        parsed: Any = tomllib.loads(f"v = {value}")["v"]
+    except tomllib.TOMLDecodeError:
+        if not value.replace("-", "").replace("_", "").isalnum():
+            raise ValueError(f"{'.'.join(parts)}: {value!r} is not a value (a number, true or "
+                             f"false, an array, or a quoted string)") from None
+        parsed = value
+    for part in reversed(parts):
+        parsed = {part: parsed}
+    return dict(parsed)
+
+
+def load_config(name_or_path: str | Path | None = None,
+                overrides: Sequence[str] = ()) -> Config:
     """Load a :class:`Config` from a TOML file or bundled preset name; ``None`` gives defaults.
+    ``overrides``: ``TABLE.FIELD=VALUE`` strings (:func:`parse_override`) applied over it, in
+    order.
 
     Raises ``ValueError`` naming the field for an unknown key, a wrong type or a bad value.
     """
-    if name_or_path is None:
+    table: dict[str, Any] = {}
+    where = "defaults"
+    if name_or_path is not None:
+        path = resolve_config_path(name_or_path)
+        table, where = read_table(path), str(path)
+    for override in overrides:
+        table = _merge(table, parse_override(override))
+    if overrides:
+        where += " with " + " ".join(overrides)
+    if not table:
         return Config()
-    path = resolve_config_path(name_or_path)
     try:
-        return from_table(Config, read_table(path), "")
+        return from_table(Config, table, "")
     except ValueError as exc:
-        raise ValueError(f"{path}: {exc}") from None
+        raise ValueError(f"{where}: {exc}") from None

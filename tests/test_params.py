@@ -12,6 +12,7 @@ from tacflight.params import (
     MapParams,
     TrajectoryParams,
     load_config,
+    parse_override,
 )
 
 
@@ -252,3 +253,54 @@ def test_defaults_are_within_the_bounds() -> None:
         value = getattr(getattr(config, section), name)
         assert isinstance(value, int) and not isinstance(value, bool)
         assert bound is None or value <= bound, dotted
+
+
+@pytest.mark.parametrize("text, table", [
+    ("trajectory.max_speed_m_s=1.2", {"trajectory": {"max_speed_m_s": 1.2}}),
+    (" exploration . min_unexplored_voxels = 20 ", {"exploration": {"min_unexplored_voxels": 20}}),
+    ("guidance.view_goals=false", {"guidance": {"view_goals": False}}),
+    ("map.bounds_min_m=[0, -1, 0.5]", {"map": {"bounds_min_m": [0, -1, 0.5]}}),
+    ('a.b="x y"', {"a": {"b": "x y"}}),
+    ("a.b=some-word_2", {"a": {"b": "some-word_2"}}),  # a bare word is a string
+    ("a.b.c=1", {"a": {"b": {"c": 1}}}),
+])
+def test_an_override_is_the_table_it_names(text: str, table: dict) -> None:
+    assert parse_override(text) == table
+
+
+@pytest.mark.parametrize("text, message", [
+    ("trajectory.max_speed_m_s", "TABLE.FIELD=VALUE"),
+    ("max_speed_m_s=1", "TABLE.FIELD=VALUE"),
+    ("trajectory..x=1", "TABLE.FIELD=VALUE"),
+    ("trajectory.max_speed_m_s=", "TABLE.FIELD=VALUE"),
+    ("trajectory.max_speed_m_s=1.2.3", "trajectory.max_speed_m_s: '1.2.3' is not a value"),
+])
+def test_a_malformed_override_names_what_is_wrong(text: str, message: str) -> None:
+    with pytest.raises(ValueError, match=message.replace(".", r"\.").replace("(", r"\(")):
+        parse_override(text)
+
+
+def test_overrides_apply_over_the_preset_in_order() -> None:
+    base = load_config("tactical-greedy")
+    cfg = load_config("tactical-greedy", ["trajectory.max_speed_m_s=1.1",
+                                          "exploration.min_unexplored_voxels=20",
+                                          "trajectory.max_speed_m_s=1.3"])
+    assert cfg.trajectory.max_speed_m_s == 1.3 and cfg.exploration.min_unexplored_voxels == 20
+    # Everything else is the preset's, the rest of the overridden tables included.
+    assert cfg.trajectory.dt_s == base.trajectory.dt_s
+    assert cfg.planning == base.planning and cfg.exploration.coverage_ratio == 0.97
+    assert load_config(None, ["map.voxel_size_m=0.25"]).map.voxel_size_m == 0.25
+    assert load_config("tactical-greedy", []) == base
+
+
+@pytest.mark.parametrize("override, field", [
+    ("trajectory.bogus=1", "trajectory.bogus"),
+    ("trajectory.max_speed_m_s=fast", "trajectory.max_speed_m_s"),
+    ("exploration.min_unexplored_voxels=2.5", "exploration.min_unexplored_voxels"),
+    ("trajectory.max_speed_m_s=-1", "trajectory.max_speed_m_s"),
+])
+def test_a_bad_override_fails_naming_the_field_and_the_override(override: str, field: str
+                                                                 ) -> None:
+    with pytest.raises(ValueError, match=field.replace(".", r"\.")) as err:
+        load_config("tactical-greedy", [override])
+    assert f"with {override}" in str(err.value)

@@ -1,7 +1,8 @@
 """Soak: fly whole missions over randomly generated indoor worlds with each preset.
 
 ``tacflight bench soak [--worlds N] [--presets A,B] [--seed S] [--size any|small|medium|large]
-[--max-sim-time S] [--min-coverage C] [--save-failures DIR] [--jobs N] [--json PATH]`` (or
+[--max-sim-time S] [--min-coverage C] [--save-failures DIR] [--set TABLE.FIELD=VALUE ...]
+[--jobs N] [--json PATH]`` (or
 ``python -m sitl.bench.soak ...``) generates ``N`` worlds (:func:`sitl.worldgen.generate_world`
 with seeds ``S, S + 1, ...``), flies :func:`sitl.mission.run_mission` on each with every
 preset, prints a markdown table of coverage, collisions and how each mission ended, and
@@ -66,6 +67,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="write the worlds of failed missions here (soak-failures)")
     parser.add_argument("--bad-inputs", type=int, default=2000,
                         help="mutated inputs fed to each reader (2000; 0 skips)")
+    parser.add_argument("--set", action="append", default=[], metavar="TABLE.FIELD=VALUE",
+                        help="override a parameter of every preset, repeatable (e.g. --set "
+                             "exploration.min_unexplored_voxels=20)")
     parser.add_argument("--jobs", type=int, default=1,
                         help="missions flown at once, each in its own process (1); the "
                              "figures are the same, the wall times those of a shared machine")
@@ -205,16 +209,16 @@ def failure_reason(figures: dict[str, Any], min_coverage: float = MIN_COVERAGE) 
     return "; ".join(reasons) or None
 
 
-def _soak_row(job: tuple[int, str, str, float, float]) -> dict[str, Any]:
-    """One soak mission, ``(world seed, size, preset, max sim time, min coverage)``: its row
-    (module docstring). A top-level function: ``--jobs`` runs it in worker processes."""
+def _soak_row(job: tuple[int, str, str, float, float, tuple[str, ...]]) -> dict[str, Any]:
+    """One soak mission, ``(world seed, size, preset, max sim time, min coverage, overrides)``:
+    its row (module docstring). A top-level function: ``--jobs`` runs it in worker processes."""
     from sitl.mission import run_mission
     from sitl.worldgen import generate_world
     from tacflight.params import load_config
 
-    world_seed, size, preset, max_sim_time_s, min_coverage = job
+    world_seed, size, preset, max_sim_time_s, min_coverage, overrides = job
     world = generate_world(world_seed, size=size)
-    result = run_mission(world, load_config(preset), world_name=world.name,
+    result = run_mission(world, load_config(preset, overrides), world_name=world.name,
                          preset_name=preset, seed=world_seed, max_sim_time_s=max_sim_time_s)
     f = result.figures
     reason = failure_reason(f, min_coverage)
@@ -240,14 +244,16 @@ def run_soak(n_worlds: int, presets: Sequence[str] = DEFAULT_PRESETS, seed: int 
              size: str = "any", max_sim_time_s: float = 1800.0,
              min_coverage: float = MIN_COVERAGE, save_dir: str | Path | None = None,
              on_run: Callable[[dict[str, Any]], None] | None = None,
-             jobs: int = 1) -> dict[str, Any]:
+             jobs: int = 1, overrides: Sequence[str] = ()) -> dict[str, Any]:
     """Fly every preset on ``n_worlds`` generated worlds (module docstring); returns the
     figures. ``on_run(row)`` is called after each mission (progress; with ``jobs`` > 1 in the
     order they end). ``save_dir``: where failing worlds are written (None: nowhere).
     ``jobs``: missions flown at once, each in its own process; the runs, the failures and
     their order are the same whatever the count (lockstep, seeded), the wall times those of
-    missions sharing the machine. Raises ``ValueError`` for ``n_worlds < 1``, ``jobs < 1``,
-    no presets, a bad seed or size, or a preset that does not load.
+    missions sharing the machine. ``overrides``: ``TABLE.FIELD=VALUE`` parameters set over
+    every preset (:func:`tacflight.params.parse_override`). Raises ``ValueError`` for
+    ``n_worlds < 1``, ``jobs < 1``, no presets, a bad seed or size, or a preset (with the
+    overrides) that does not load.
     """
     from sitl.worldgen import generate_world, generated_comment, save_world
     from tacflight.params import load_config
@@ -258,11 +264,12 @@ def run_soak(n_worlds: int, presets: Sequence[str] = DEFAULT_PRESETS, seed: int 
         raise ValueError(f"jobs must be an integer >= 1, got {jobs!r}")
     if not presets:
         raise ValueError("presets must name at least one preset")
+    overrides = tuple(overrides)
     for name in presets:  # a preset that does not load fails here, before any flight
-        load_config(name)
+        load_config(name, overrides)
     for i in range(n_worlds):  # likewise a bad seed or size (and it is cheap)
         generate_world(seed + i, size=size)
-    todo = [(seed + i, size, preset, float(max_sim_time_s), float(min_coverage))
+    todo = [(seed + i, size, preset, float(max_sim_time_s), float(min_coverage), overrides)
             for i in range(n_worlds) for preset in presets]
     rows: list[dict[str, Any] | None] = [None] * len(todo)
     saved: dict[int, str | None] = {}  # world seed -> the failing world's file
@@ -300,7 +307,8 @@ def run_soak(n_worlds: int, presets: Sequence[str] = DEFAULT_PRESETS, seed: int 
                 for r in runs if r["reason"] is not None]
     coverages = [r["coverage"] for r in runs]
     return {
-        "worlds": n_worlds, "presets": list(presets), "seed": seed, "size": size,
+        "worlds": n_worlds, "presets": list(presets), "overrides": list(overrides),
+        "seed": seed, "size": size,
         "min_coverage_required": min_coverage,
         "missions": len(runs), "passed": sum(r["passed"] for r in runs),
         "failed": len(failures),
@@ -374,7 +382,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     result = run_soak(args.worlds, presets, args.seed, size=args.size,
                       max_sim_time_s=args.max_sim_time, min_coverage=args.min_coverage,
                       save_dir=args.save_failures or None, on_run=progress,
-                      jobs=args.jobs)
+                      jobs=args.jobs, overrides=args.set)
     if args.bad_inputs > 0:
         result["bad_inputs"] = bad_input_sweep(args.bad_inputs, args.seed)
         crashed = sum(v["crashed"] for v in result["bad_inputs"].values())

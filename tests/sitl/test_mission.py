@@ -116,6 +116,25 @@ def test_sim_saves_the_map_for_octovis_and_as_npz(tmp_path, capsys) -> None:
     np.testing.assert_array_equal(states, npz.state)
 
 
+def test_sim_flies_the_preset_with_the_overrides_it_is_given(tmp_path, capsys) -> None:
+    # `tacflight sim --set`: the override reaches the flight (a faster take-off scan: the
+    # mission is exploring by 8 s, where the preset's is still turning), the JSON records it,
+    # and a bad one stops the command before it flies.
+    from tacflight.cli import main
+
+    args = ["sim", "--world", "test_room", "--max-sim-time", "8"]
+    assert main([*args, "--json", str(tmp_path / "a.json")]) == 1
+    assert main([*args, "--set", "guidance.scan_yaw_rate_rad_s=2.5", "--json",
+                 str(tmp_path / "b.json")]) == 1
+    a, b = (json.loads((tmp_path / f"{n}.json").read_text()) for n in "ab")
+    assert "overrides" not in a and b["overrides"] == ["guidance.scan_yaw_rate_rad_s=2.5"]
+    assert list(b).index("overrides") == list(b).index("preset") + 1
+    assert a["counters"]["replans"] == 0 < b["counters"]["replans"]
+    capsys.readouterr()
+    assert main([*args, "--set", "trajectory.max_speed_m_s=fast"]) == 2
+    assert "trajectory.max_speed_m_s must be a number" in capsys.readouterr().err
+
+
 def tall_room():
     """An 8 x 6 m room with a 6 m ceiling, 3.8 m above the flight band (home 1.2 m, band up to
     2.2 m), and a cupboard against one wall. (A 4.2 m or 5 m ceiling is seen from the band

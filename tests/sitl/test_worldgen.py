@@ -234,6 +234,8 @@ def test_soak_records_a_cut_short_mission_as_a_replayable_failure(tmp_path: Path
         run_soak(0)
     with pytest.raises(ValueError, match="jobs"):
         run_soak(1, jobs=0)
+    with pytest.raises(ValueError, match=r"trajectory\.bogus"):  # before any flight
+        run_soak(1, overrides=["trajectory.bogus=1"])
 
 
 def _without_wall(result: dict) -> dict:
@@ -247,13 +249,17 @@ def _without_wall(result: dict) -> dict:
 def test_soak_in_worker_processes_gives_the_same_runs_in_the_same_order(tmp_path: Path) -> None:
     from sitl.bench.soak import run_soak
 
+    # With a faster take-off scan (an override, which the workers get too) the missions are
+    # exploring by the time they are cut short.
     args = dict(presets=["tactical-greedy", "reckless-systematic"], seed=3, size="small",
-                max_sim_time_s=8.0)
+                max_sim_time_s=8.0, overrides=["guidance.scan_yaw_rate_rad_s=2.5"])
     seen: list[tuple[int, str]] = []
     one = run_soak(2, **args, save_dir=tmp_path / "one")
     two = run_soak(2, **args, save_dir=tmp_path / "two", jobs=2,
                    on_run=lambda r: seen.append((r["world_seed"], r["preset"])))
     assert _without_wall(two) == _without_wall(one)
+    assert two["overrides"] == ["guidance.scan_yaw_rate_rad_s=2.5"]
+    assert all(r["counters"]["replans"] > 0 for r in two["runs"])
     order = [(r["world_seed"], r["preset"]) for r in one["runs"]]
     assert order == [(3, "tactical-greedy"), (3, "reckless-systematic"),
                      (4, "tactical-greedy"), (4, "reckless-systematic")]
@@ -283,7 +289,7 @@ def _late_first_row(job: tuple) -> dict:
     """A stand-in for a soak mission whose first missions end last (worker processes)."""
     import time as _time
 
-    world_seed, _, preset, _, _ = job
+    world_seed, _, preset, _, _, _ = job
     _time.sleep(0.4 * (13 - world_seed) + (0.2 if preset == "a" else 0.0))
     return {"world": f"w{world_seed}", "world_seed": world_seed, "preset": preset,
             "reason": None, "passed": True, "coverage": 1.0, "collisions": 0,
@@ -293,7 +299,7 @@ def _late_first_row(job: tuple) -> dict:
 def test_soak_keeps_the_run_order_when_missions_end_out_of_order(monkeypatch) -> None:
     from sitl.bench import soak
 
-    monkeypatch.setattr("tacflight.params.load_config", lambda name: None)
+    monkeypatch.setattr("tacflight.params.load_config", lambda name, overrides=(): None)
     monkeypatch.setattr(soak, "_soak_row", _late_first_row)
     seen: list[tuple[int, str]] = []
     result = soak.run_soak(2, ["a", "b"], 11, size="small", jobs=2,
