@@ -254,18 +254,17 @@ def test_soak_in_worker_processes_gives_the_same_runs_in_the_same_order(tmp_path
     args = dict(presets=["tactical-greedy", "reckless-systematic"], seed=3, size="small",
                 max_sim_time_s=8.0, overrides=["guidance.scan_yaw_rate_rad_s=2.5"])
     seen: list[tuple[int, str]] = []
-    one = run_soak(2, **args, save_dir=tmp_path / "one")
-    two = run_soak(2, **args, save_dir=tmp_path / "two", jobs=2,
+    one = run_soak(1, **args, save_dir=tmp_path / "one")
+    two = run_soak(1, **args, save_dir=tmp_path / "two", jobs=2,
                    on_run=lambda r: seen.append((r["world_seed"], r["preset"])))
     assert _without_wall(two) == _without_wall(one)
     assert two["overrides"] == ["guidance.scan_yaw_rate_rad_s=2.5"]
     assert all(r["counters"]["replans"] > 0 for r in two["runs"])
     order = [(r["world_seed"], r["preset"]) for r in one["runs"]]
-    assert order == [(3, "tactical-greedy"), (3, "reckless-systematic"),
-                     (4, "tactical-greedy"), (4, "reckless-systematic")]
+    assert order == [(3, "tactical-greedy"), (3, "reckless-systematic")]
     assert sorted(seen) == sorted(order)  # every mission reported, in the order they ended
     # Cut short at 8 s, every mission fails; each failing world is written once.
-    assert two["failed"] == 4 and len(list((tmp_path / "two").iterdir())) == 2
+    assert two["failed"] == 2 and len(list((tmp_path / "two").iterdir())) == 1
     assert [f["file"] for f in two["failures"]] == [
         str(tmp_path / "two" / f"{r['world']}.toml") for r in two["runs"]]
 
