@@ -790,7 +790,8 @@ class Guidance:
         """Where to land, home being unreachable: the centre of the nearest voxel the planner
         can reach from the vehicle (at ``pos``) whose column the map has seen free down to the
         ground (the voxels above the ground's own, from the take-off's start height), and every
-        column within the vehicle's radius and half a voxel of it. None, to land where the
+        column within the clearance paths keep (``planning.clearance_m`` and
+        ``guidance.planning_margin_m``) and half a voxel of it. None, to land where the
         vehicle is: when its own footprint is so; when the ground is not known (a flight
         resumed in the air); or when no reachable voxel is so (counted,
         ``landings_unclear``)."""
@@ -804,13 +805,16 @@ class Guidance:
         if k_lo < self.map.shape[2]:
             free = self.map.state[:, :, k_lo:] == FREE
             clear[:, :, k_lo:] = np.cumprod(free, axis=2, dtype=np.uint8).astype(bool)
-        # The whole footprint clear: every column within the vehicle's radius (and half a
-        # voxel) of the spot's (the rotors of a vehicle beside a desk overhang it).
+        # The whole footprint clear: every column within the paths' clearance (and half a
+        # voxel) of the spot's (the rotors of a vehicle beside a desk overhang it). Within
+        # the vehicle's radius only, a spot's nearest solid face could lie 0.05 m beyond the
+        # rotors: with the noise model's face rule tried in session 27 (a map one voxel more
+        # exact beside a box), generated world 7's descent to such a spot touched the box.
         h = grid.voxel_size_m
-        n = math.ceil(self.config.planning.vehicle_radius_m / h + 0.5)
+        radius = self.config.planning.clearance_m + self.params.planning_margin_m
+        n = math.ceil(radius / h + 0.5)
         o = np.arange(-n, n + 1)
-        disc = np.hypot(o[:, None], o[None, :]) * h <= self.config.planning.vehicle_radius_m \
-            + 0.5 * h + 1e-9
+        disc = np.hypot(o[:, None], o[None, :]) * h <= radius + 0.5 * h + 1e-9
         clear = ndimage.binary_erosion(clear, structure=disc[:, :, None])
         here = grid.index_of(np.asarray(pos, dtype=float).reshape(1, 3))[0]
         if grid.in_bounds(here.reshape(1, 3))[0] and clear[tuple(here)]:

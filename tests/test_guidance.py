@@ -658,9 +658,13 @@ def test_home_unreachable_lands_at_the_nearest_spot_with_nothing_under_it(
     on_desk = bool(np.all((pos[:2] > [3.4 - 0.25, 2.0 - 0.25]) & (pos[:2] < [4.6 + 0.25,
                                                                            3.2 + 0.25])))
     if desk:
-        # Off the desk (with the vehicle's radius), at the desk's nearest free column.
+        # Off the desk by the clearance paths keep (0.4 m: within the vehicle's radius alone
+        # the rotors stopped 0.06 m from the desk's edge), at the desk's nearest free column.
         assert g.counters.landing_spot_moves == 1
         assert not on_desk, pos
+        gap = np.maximum(np.maximum([3.4, 2.0] - pos[:2], pos[:2] - [4.6, 3.2]), 0.0)
+        keep = g.config.planning.clearance_m + g.config.guidance.planning_margin_m
+        assert float(np.hypot(*gap)) >= keep - 1e-6, (pos, keep)
         assert np.linalg.norm(pos[:2] - away[:2]) < 1.2
     else:
         assert g.counters.landing_spot_moves == 0
