@@ -808,8 +808,8 @@ class Guidance:
         # The whole footprint clear: every column within the paths' clearance (and half a
         # voxel) of the spot's (the rotors of a vehicle beside a desk overhang it). Within
         # the vehicle's radius only, a spot's nearest solid face could lie 0.05 m beyond the
-        # rotors: with the noise model's face rule tried in session 27 (a map one voxel more
-        # exact beside a box), generated world 7's descent to such a spot touched the box.
+        # rotors: a soak mission (generated world 7, noisy camera) that found its own
+        # footprint clear so, 0.25 m beside a box's face, touched the box coming down.
         h = grid.voxel_size_m
         radius = self.config.planning.clearance_m + self.params.planning_margin_m
         n = math.ceil(radius / h + 0.5)

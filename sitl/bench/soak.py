@@ -267,8 +267,7 @@ def run_soak(n_worlds: int, presets: Sequence[str] = DEFAULT_PRESETS, seed: int 
     overrides = tuple(overrides)
     for name in presets:  # a preset that does not load fails here, before any flight
         load_config(name, overrides)
-    for i in range(n_worlds):  # likewise a bad seed or size (and it is cheap)
-        generate_world(seed + i, size=size)
+    generate_world(seed, size=size)  # likewise a bad seed or size (the rest are seed + i)
     todo = [(seed + i, size, preset, float(max_sim_time_s), float(min_coverage), overrides)
             for i in range(n_worlds) for preset in presets]
     rows: list[dict[str, Any] | None] = [None] * len(todo)
